@@ -1,0 +1,83 @@
+"""Time to fit RewardGP next to a plain BoTorch SingleTaskGP on the same data (issue 2).
+
+Two peers, both fitted with ``fit_gpytorch_mll`` on the same d = 4 data:
+- ``SingleTaskGP`` as BoTorch builds it by default (its own kernel and priors),
+- ``SingleTaskGP`` given RewardGP's kernel, likelihood and transforms, which isolates what
+  the RewardGP class itself adds.
+
+Usage: ``python -m benchmarks.gp_fit [--repeats 5] [--threads 1]``
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import torch
+from botorch.fit import fit_gpytorch_mll
+from botorch.models import SingleTaskGP
+from botorch.models.transforms.input import Normalize
+from botorch.models.transforms.outcome import Standardize
+from gpytorch.constraints import GreaterThan
+from gpytorch.likelihoods import GaussianLikelihood
+from gpytorch.mlls import ExactMarginalLogLikelihood
+
+from benchmarks._common import median_time, set_threads
+from rewardgp.models import RewardGP, squared_exponential
+
+
+def data(n: int, d: int = 4, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand(n, d, generator=g, dtype=torch.float64)
+    y = torch.sin(3 * x).sum(-1) - (x**2).sum(-1) + 0.1 * torch.randn(n, generator=g, dtype=torch.float64)
+    return x, y
+
+
+def fit_reward_gp(x, y):
+    return RewardGP(x, y).fit()
+
+
+def fit_botorch_default(x, y):
+    model = SingleTaskGP(
+        x, y.unsqueeze(-1), input_transform=Normalize(d=x.shape[-1]), outcome_transform=Standardize(m=1)
+    )
+    fit_gpytorch_mll(ExactMarginalLogLikelihood(model.likelihood, model))
+    return model
+
+
+def fit_botorch_same_kernel(x, y):
+    likelihood = GaussianLikelihood(noise_constraint=GreaterThan(1e-6))
+    likelihood.noise = 0.1
+    model = SingleTaskGP(
+        x,
+        y.unsqueeze(-1),
+        likelihood=likelihood,
+        covar_module=squared_exponential(x.shape[-1]),
+        input_transform=Normalize(d=x.shape[-1]),
+        outcome_transform=Standardize(m=1),
+    )
+    fit_gpytorch_mll(ExactMarginalLogLikelihood(model.likelihood, model))
+    return model
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--sizes", type=int, nargs="+", default=[15, 100, 1000])
+    args = parser.parse_args()
+    set_threads(args.threads)
+    print(f"fit time, median of {args.repeats} (threads={args.threads}), d = 4, float64")
+    header = f"{'n':>6} {'RewardGP s':>11} {'STGP same-kernel s':>19} {'ratio':>6} {'STGP default s':>15} {'ratio':>6}"
+    print(header)
+    print("-" * len(header))
+    for n in args.sizes:
+        x, y = data(n)
+        repeats = args.repeats if n <= 100 else max(3, args.repeats // 2)
+        ours, _ = median_time(lambda x=x, y=y: fit_reward_gp(x, y), repeats=repeats)
+        same, _ = median_time(lambda x=x, y=y: fit_botorch_same_kernel(x, y), repeats=repeats)
+        default, _ = median_time(lambda x=x, y=y: fit_botorch_default(x, y), repeats=repeats)
+        print(f"{n:>6} {ours:>11.4f} {same:>19.4f} {ours / same:>6.2f} {default:>15.4f} {ours / default:>6.2f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,149 @@
+"""Which observed outcome to ask the rater about, and whether to ask at all.
+
+Daniel et al. 2014, Table I: ``o+ = argmax_o u(o)`` over the library of observed
+outcomes; the rater is asked about ``o+`` only if it is not rated yet and the model is
+uncertain there, ``sigma(o+) / sigma_n > lambda``; otherwise no more questions this
+iteration.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import torch
+from botorch.acquisition import AcquisitionFunction
+from torch import Tensor
+
+from rewardgp.acquisition.functions import evaluate_on
+from rewardgp.acquisition.library import OutcomeLibrary
+
+
+class RatingModel(Protocol):
+    """What selection needs of a reward model (``RewardGP`` and its subclasses have it)."""
+
+    @property
+    def noise_std(self) -> Tensor: ...
+
+    def predict(self, outcomes: Tensor) -> tuple[Tensor, Tensor]: ...
+
+
+@dataclass(frozen=True)
+class Query:
+    """A question to the rater about one observed outcome.
+
+    Attributes:
+        index: The outcome's index in the library.
+        rollout_id: The rollout that produced it.
+        iteration: The iteration it was observed at.
+        outcome: Its outcome features, ``d``.
+        acquisition_value: ``u(o+)``.
+        std: The posterior standard deviation of the latent reward there (rating units).
+        noise_std: The model's rater noise ``sigma_n`` (rating units).
+    """
+
+    index: int
+    rollout_id: int
+    iteration: int
+    outcome: Tensor
+    acquisition_value: float
+    std: float
+    noise_std: float
+
+    @property
+    def ratio(self) -> float:
+        """``sigma(o+) / sigma_n``, the quantity compared with lambda."""
+        return self.std / self.noise_std
+
+
+@dataclass(frozen=True)
+class Selection:
+    """The outcome of one selection step.
+
+    Attributes:
+        query: The question to ask, or ``None`` when the rule says stop.
+        nominee: Library index of the acquisition's argmax ``o+`` (``None`` if there were
+            no candidates), asked about or not.
+        reason: ``"query"``, ``"rated"`` (``o+`` already rated), ``"certain"``
+            (``sigma/sigma_n <= lambda``) or ``"no candidates"``.
+    """
+
+    query: Query | None
+    nominee: int | None
+    reason: str
+
+
+def select_query(
+    model: RatingModel,
+    library: OutcomeLibrary,
+    acquisition: AcquisitionFunction,
+    *,
+    threshold: float,
+    candidates: Tensor | None = None,
+    top_k: int = 1,
+) -> Selection:
+    """Nominate ``o+`` by the acquisition function and apply the lambda rule.
+
+    With ``top_k = 1`` this is Table I of Daniel et al. 2014 as written. With
+    ``top_k > 1`` the ``k`` outcomes of highest acquisition value are tried in order and
+    the first unrated one with ``sigma/sigma_n > lambda`` is asked about: an old,
+    well-predicted outcome at the argmax then no longer silences the rater.
+
+    Args:
+        model: The reward model.
+        library: The observed outcomes.
+        acquisition: Any BoTorch acquisition function of ``b x 1 x d`` inputs.
+        threshold: lambda, ``>= 0``.
+        candidates: Library indices (long) or an ``N`` boolean mask of the outcomes to
+            choose among; all by default.
+        top_k: How many of the best candidates the lambda test may look at.
+    """
+    if threshold < 0:
+        raise ValueError(f"threshold must be >= 0; got {threshold}")
+    if top_k < 1:
+        raise ValueError(f"top_k must be >= 1; got {top_k}")
+    index = _candidate_indices(library, candidates)
+    if index.numel() == 0:
+        return Selection(query=None, nominee=None, reason="no candidates")
+    values = evaluate_on(acquisition, library.outcomes[index])
+    order = torch.argsort(values, descending=True, stable=True)[:top_k]
+    ranked = index[order]
+    _, std = model.predict(library.outcomes[ranked])
+    noise = float(model.noise_std)
+    rated = library.rated[ranked]
+    for j in range(ranked.numel()):
+        if bool(rated[j]) or float(std[j]) / noise <= threshold:
+            continue
+        i = int(ranked[j])
+        query = Query(
+            index=i,
+            rollout_id=int(library.rollout_ids[i]),
+            iteration=int(library.iterations[i]),
+            outcome=library.outcomes[i].clone(),
+            acquisition_value=float(values[order[j]]),
+            std=float(std[j]),
+            noise_std=noise,
+        )
+        return Selection(query=query, nominee=int(ranked[0]), reason="query")
+    # The reason speaks of o+ itself, the argmax.
+    return Selection(query=None, nominee=int(ranked[0]), reason="rated" if bool(rated[0]) else "certain")
+
+
+def _candidate_indices(library: OutcomeLibrary, candidates: Tensor | None) -> Tensor:
+    n = len(library)
+    if candidates is None:
+        return torch.arange(n, device=library.device)
+    candidates = torch.as_tensor(candidates, device=library.device)
+    if candidates.dtype == torch.bool:
+        if candidates.shape != (n,):
+            raise ValueError(f"a candidate mask must have shape ({n},) like the library; got {tuple(candidates.shape)}")
+        return candidates.nonzero().squeeze(-1)
+    if candidates.dim() != 1 or candidates.is_floating_point():
+        raise ValueError(
+            f"candidates must be a 1-d tensor of indices or a mask; got {candidates.dtype}, {tuple(candidates.shape)}"
+        )
+    if candidates.numel() and (candidates.min() < 0 or candidates.max() >= n):
+        raise ValueError(
+            f"candidate indices must be in [0, {n}); got [{int(candidates.min())}, {int(candidates.max())}]"
+        )
+    return candidates.long()

@@ -1,0 +1,234 @@
+"""The reward model of Daniel et al. 2014: a GP over outcome features, trained on ratings.
+
+R(o) = f(o) + eps, f ~ GP(m, k), eps ~ N(0, sigma_n^2), with the rater's noise sigma_n
+learned. It is a BoTorch ``SingleTaskGP``, so every BoTorch acquisition function takes it.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from botorch.fit import fit_gpytorch_mll
+from botorch.models import SingleTaskGP
+from botorch.models.transforms.input import Normalize
+from botorch.models.transforms.outcome import Standardize
+from gpytorch.constraints import GreaterThan
+from gpytorch.kernels import Kernel, ScaleKernel
+from gpytorch.likelihoods import GaussianLikelihood
+from gpytorch.mlls import ExactMarginalLogLikelihood
+from torch import Tensor
+
+from rewardgp._checks import as_tensor, check_finite, check_like, check_nonempty, check_same_length
+from rewardgp.models.kernels import squared_exponential
+
+
+@dataclass(frozen=True)
+class Hyperparameters:
+    """A reward GP's hyperparameters in the units of the raw outcomes and ratings.
+
+    Attributes:
+        signal_std: ``theta0``, the prior standard deviation of f (rating units).
+        lengthscale: ``theta1`` per outcome dimension, ``d`` (outcome units; with the
+            isotropic kernel on normalised inputs the ratio between dimensions is the
+            ratio of their observed ranges).
+        noise_std: ``sigma_n``, the rater's noise (rating units).
+    """
+
+    signal_std: float
+    lengthscale: Tensor
+    noise_std: float
+
+
+def check_outcomes_and_ratings(outcomes: object, ratings: object) -> tuple[Tensor, Tensor]:
+    """Validate a batch of outcomes ``n x d`` and ratings ``n`` (or ``n x 1``).
+
+    Returns both as tensors, ratings flattened to ``n``.
+    """
+    outcomes = as_tensor("outcomes", outcomes, ndim=2)
+    if not outcomes.is_floating_point():
+        raise ValueError(f"outcomes must be floating point; got {outcomes.dtype}")
+    ratings = as_tensor("ratings", ratings, ndim=(1, 2))
+    if ratings.dim() == 2:
+        if ratings.shape[1] != 1:
+            raise ValueError(f"ratings must have shape (n,) or (n, 1); got {tuple(ratings.shape)}")
+        ratings = ratings.squeeze(-1)
+    check_nonempty("outcomes", outcomes)
+    check_same_length("outcomes", outcomes, "ratings", ratings)
+    check_like("ratings", ratings, outcomes, "outcomes")
+    check_finite("outcomes", outcomes)
+    check_finite("ratings", ratings)
+    return outcomes, ratings
+
+
+class RewardGP(SingleTaskGP):
+    """An exact GP reward model over outcome features, fitted to noisy ratings.
+
+    Inputs are normalised to the unit cube (BoTorch's ``Normalize``) and ratings
+    standardised (``Standardize``); the default kernel is the paper's scaled squared
+    exponential (Daniel et al. 2014, eq. 2) on the normalised inputs. Hyperparameters
+    ``theta0, theta1, sigma_n`` are fitted by maximising the exact marginal likelihood
+    with BoTorch's :func:`~botorch.fit.fit_gpytorch_mll` (:meth:`fit`).
+
+    Example:
+        >>> model = RewardGP(outcomes, ratings).fit()
+        >>> mean, std = model.predict(library.outcomes)
+
+    Args:
+        outcomes: ``n x d`` outcome features (float64 recommended).
+        ratings: ``n`` ratings, finite.
+        covar_module: Any GPyTorch kernel on ``d`` inputs; default
+            :func:`~rewardgp.models.kernels.squared_exponential`.
+        ard: With the default kernel, one lengthscale per outcome dimension.
+        noise_lower: Lower bound of the (standardised) noise variance.
+        normalize_inputs: Apply ``Normalize``; turn off for inputs already on a unit scale.
+    """
+
+    def __init__(
+        self,
+        outcomes: Tensor,
+        ratings: Tensor,
+        *,
+        covar_module: Kernel | None = None,
+        ard: bool = False,
+        noise_lower: float = 1e-6,
+        normalize_inputs: bool = True,
+    ) -> None:
+        outcomes, ratings = check_outcomes_and_ratings(outcomes, ratings)
+        d = outcomes.shape[-1]
+        if covar_module is None:
+            covar_module = squared_exponential(d, ard=ard)
+        self._config: dict[str, Any] = {
+            "covar_module": covar_module,
+            "ard": ard,
+            "noise_lower": noise_lower,
+            "normalize_inputs": normalize_inputs,
+        }
+        likelihood = GaussianLikelihood(noise_constraint=GreaterThan(noise_lower))
+        likelihood.noise = max(0.1, 2 * noise_lower)  # standardised units
+        super().__init__(
+            outcomes,
+            ratings.unsqueeze(-1),
+            likelihood=likelihood,
+            covar_module=covar_module,
+            outcome_transform=Standardize(m=1),
+            input_transform=Normalize(d=d) if normalize_inputs else None,
+        )
+        self._outcomes = outcomes
+        self._ratings = ratings
+
+    @property
+    def outcomes(self) -> Tensor:
+        """The raw training outcomes, ``n x d``."""
+        return self._outcomes
+
+    @property
+    def ratings(self) -> Tensor:
+        """The raw training ratings, ``n``."""
+        return self._ratings
+
+    @property
+    def outcome_dim(self) -> int:
+        """The outcome dimension ``d``."""
+        return self._outcomes.shape[-1]
+
+    def fit(self, **kwargs: Any) -> RewardGP:
+        """Fit the hyperparameters by maximising the exact marginal likelihood; returns ``self``.
+
+        Keyword arguments go to :func:`botorch.fit.fit_gpytorch_mll`.
+        """
+        mll = ExactMarginalLogLikelihood(self.likelihood, self)
+        fit_gpytorch_mll(mll, **kwargs)
+        self.eval()
+        return self
+
+    def check_outcomes(self, name: str, outcomes: object) -> Tensor:
+        """Validate a batch of query outcomes ``m x d`` against this model."""
+        outcomes = as_tensor(name, outcomes, ndim=2)
+        if outcomes.shape[-1] != self.outcome_dim:
+            raise ValueError(
+                f"{name} must have {self.outcome_dim} columns (the outcome dimension); "
+                f"got shape {tuple(outcomes.shape)}"
+            )
+        check_like(name, outcomes, self._outcomes, "the model's training outcomes")
+        check_finite(name, outcomes)
+        return outcomes
+
+    def predict(self, outcomes: Tensor) -> tuple[Tensor, Tensor]:
+        """Posterior mean and standard deviation of the latent reward f, in rating units.
+
+        Args:
+            outcomes: ``m x d`` outcome features.
+
+        Returns:
+            ``(mean, std)``, each of shape ``m``; ``std`` excludes the rater's noise.
+        """
+        outcomes = self.check_outcomes("outcomes", outcomes)
+        self.eval()
+        with torch.no_grad():
+            posterior = self.posterior(outcomes)
+        return posterior.mean.squeeze(-1), posterior.variance.clamp_min(0.0).sqrt().squeeze(-1)
+
+    @property
+    def noise_std(self) -> Tensor:
+        """sigma_n, the rater's noise standard deviation in rating units (a scalar tensor)."""
+        noise = self.likelihood.noise.detach().squeeze()
+        return noise.sqrt() * self.outcome_transform.stdvs.squeeze()
+
+    def hyperparameters(self) -> Hyperparameters:
+        """``theta0, theta1, sigma_n`` in raw units (the default, scaled kernel only)."""
+        if not isinstance(self.covar_module, ScaleKernel) or self.covar_module.base_kernel.lengthscale is None:
+            raise TypeError("hyperparameters() needs a ScaleKernel over a kernel with a lengthscale")
+        stdv = self.outcome_transform.stdvs.squeeze()
+        lengthscale = self.covar_module.base_kernel.lengthscale.detach().reshape(-1)
+        if self._config["normalize_inputs"]:
+            lengthscale = lengthscale * self.input_transform.coefficient.detach().reshape(-1)
+        else:
+            lengthscale = lengthscale.expand(self.outcome_dim)
+        signal = self.covar_module.outputscale.detach().sqrt() * stdv
+        return Hyperparameters(
+            signal_std=float(signal), lengthscale=lengthscale.clone(), noise_std=float(self.noise_std)
+        )
+
+    def add_ratings(self, outcomes: Tensor, ratings: Tensor, *, refit: bool = False) -> RewardGP:
+        """A model that has also seen ``(outcomes, ratings)``; ``self`` is left unchanged.
+
+        Without ``refit`` it is BoTorch's cheap conditioning
+        (:meth:`~botorch.models.model.Model.condition_on_observations`): the same
+        hyperparameters and the same input and rating scaling, an updated posterior.
+        With ``refit`` a fresh model on all ratings, warm-started from these
+        hyperparameters, is fitted again (its scaling follows the new data).
+
+        Args:
+            outcomes: ``m x d`` new outcomes.
+            ratings: ``m`` new ratings.
+            refit: Refit the hyperparameters on all data.
+        """
+        outcomes = self.check_outcomes("outcomes", outcomes)
+        outcomes, ratings = check_outcomes_and_ratings(outcomes, ratings)
+        all_outcomes = torch.cat([self._outcomes, outcomes])
+        all_ratings = torch.cat([self._ratings, ratings])
+        if refit:
+            new = self._rebuild(all_outcomes, all_ratings)
+            return new.fit()
+        self.eval()
+        with torch.no_grad():
+            self.posterior(outcomes)  # fills the caches that conditioning extends
+        new = self.condition_on_observations(outcomes, ratings.unsqueeze(-1))
+        new._outcomes, new._ratings = all_outcomes, all_ratings
+        return new
+
+    def _rebuild(self, outcomes: Tensor, ratings: Tensor) -> RewardGP:
+        """A new model of the same configuration on other data, with these hyperparameters."""
+        new = self._new_like(outcomes, ratings)
+        hyper = {
+            k: v for k, v in self.state_dict().items() if not k.startswith(("input_transform.", "outcome_transform."))
+        }
+        new.load_state_dict(hyper, strict=False)
+        return new
+
+    def _new_like(self, outcomes: Tensor, ratings: Tensor) -> RewardGP:
+        config = {k: copy.deepcopy(v) if isinstance(v, torch.nn.Module) else v for k, v in self._config.items()}
+        return type(self)(outcomes, ratings, **config)

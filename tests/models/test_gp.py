@@ -1,0 +1,187 @@
+import math
+
+import pytest
+import torch
+from botorch.models.model import Model
+from gpytorch.kernels import MaternKernel, ScaleKernel
+
+from rewardgp.models import RewardGP
+
+D64 = torch.float64
+
+
+def plain_se(a: torch.Tensor, b: torch.Tensor, signal2: float, lengthscale: float) -> torch.Tensor:
+    """theta0^2 exp(-||a - b||^2 / (2 theta1^2)), written out with loops."""
+    out = torch.empty(a.shape[0], b.shape[0], dtype=D64)
+    for i in range(a.shape[0]):
+        for j in range(b.shape[0]):
+            out[i, j] = signal2 * math.exp(-float(((a[i] - b[j]) ** 2).sum()) / (2 * lengthscale**2))
+    return out
+
+
+def set_hyperparameters(model: RewardGP, *, lengthscale: float, outputscale: float, noise: float, mean: float) -> dict:
+    """Set the hyperparameters; returns the values the model holds (GPyTorch's
+    constraint transforms round the raw values, so the closed form reads them back)."""
+    model.covar_module.base_kernel.lengthscale = lengthscale
+    model.covar_module.outputscale = outputscale
+    model.likelihood.noise = noise
+    model.mean_module.constant = mean
+    model.eval()
+    return {
+        "lengthscale": float(model.covar_module.base_kernel.lengthscale),
+        "outputscale": float(model.covar_module.outputscale),
+        "noise": float(model.likelihood.noise),
+        "mean": float(model.mean_module.constant),
+    }
+
+
+def closed_form(x_train, y_train, x_test, *, lengthscale, outputscale, noise, mean):
+    """Daniel et al. 2014: mu = m + k^T K^-1 (R - m), sigma^2 = k(o,o) - k^T K^-1 k, on
+    normalised inputs and standardised ratings, mapped back to rating units."""
+    lo, hi = x_train.min(0).values, x_train.max(0).values
+    xn, tn = (x_train - lo) / (hi - lo), (x_test - lo) / (hi - lo)
+    ym, ys = y_train.mean(), y_train.std()
+    r = (y_train - ym) / ys
+    K = plain_se(xn, xn, outputscale, lengthscale) + noise * torch.eye(len(xn), dtype=D64)
+    k = plain_se(xn, tn, outputscale, lengthscale)
+    alpha = torch.linalg.solve(K, r - mean)
+    mu = mean + k.T @ alpha
+    var = outputscale - (k * torch.linalg.solve(K, k)).sum(0)
+    return ym + ys * mu, ys**2 * var
+
+
+@pytest.fixture
+def data(generator):
+    x = 5 * torch.rand(25, 3, generator=generator, dtype=D64) - 2
+    y = torch.sin(x).sum(-1) + 0.1 * torch.randn(25, generator=generator, dtype=D64)
+    return x, y
+
+
+def test_is_a_botorch_model(data):
+    assert isinstance(RewardGP(*data), Model)
+
+
+def test_posterior_equals_the_closed_form(data, generator):
+    x, y = data
+    hyper = {"lengthscale": 0.4, "outputscale": 1.7, "noise": 0.05, "mean": 0.3}
+    model = RewardGP(x, y)
+    hyper = set_hyperparameters(model, **hyper)
+    test = 5 * torch.rand(7, 3, generator=generator, dtype=D64) - 2
+    mean, std = model.predict(test)
+    mu, var = closed_form(x, y, test, **hyper)
+    assert torch.allclose(mean, mu, atol=1e-8, rtol=0)
+    assert torch.allclose(std**2, var, atol=1e-8, rtol=0)
+    assert float(model.noise_std) == pytest.approx(math.sqrt(hyper["noise"]) * float(y.std()), rel=1e-10)
+
+
+def test_conditioning_on_a_new_rating_equals_the_closed_form(data, generator):
+    x, y = data
+    hyper = {"lengthscale": 0.4, "outputscale": 1.7, "noise": 0.05, "mean": 0.3}
+    model = RewardGP(x, y)
+    h = set_hyperparameters(model, **hyper)
+    new_x = 5 * torch.rand(2, 3, generator=generator, dtype=D64) - 2
+    new_y = torch.tensor([0.5, -1.0], dtype=D64)
+    updated = model.add_ratings(new_x, new_y)
+    assert model.outcomes.shape[0] == 25  # the original is unchanged
+    assert updated.outcomes.shape[0] == 27
+    test = 5 * torch.rand(5, 3, generator=generator, dtype=D64) - 2
+    mean, std = updated.predict(test)
+    # The same hyperparameters and the old scaling, on all 27 ratings.
+    lo, hi = x.min(0).values, x.max(0).values
+    ym, ys = y.mean(), y.std()
+    xa, ya = torch.cat([x, new_x]), torch.cat([y, new_y])
+    xn, tn = (xa - lo) / (hi - lo), (test - lo) / (hi - lo)
+    K = plain_se(xn, xn, h["outputscale"], h["lengthscale"]) + h["noise"] * torch.eye(27, dtype=D64)
+    k = plain_se(xn, tn, h["outputscale"], h["lengthscale"])
+    mu = ym + ys * (h["mean"] + k.T @ torch.linalg.solve(K, (ya - ym) / ys - h["mean"]))
+    var = ys**2 * (h["outputscale"] - (k * torch.linalg.solve(K, k)).sum(0))
+    assert torch.allclose(mean, mu, atol=1e-8, rtol=0)
+    assert torch.allclose(std**2, var, atol=1e-8, rtol=0)
+
+
+def test_refit_on_request_moves_the_hyperparameters(data, generator):
+    x, y = data
+    model = RewardGP(x[:10], y[:10]).fit()
+    before = model.hyperparameters()
+    refitted = model.add_ratings(x[10:], y[10:], refit=True)
+    after = refitted.hyperparameters()
+    assert refitted.outcomes.shape[0] == 25
+    assert not torch.allclose(before.lengthscale, after.lengthscale)
+    # A refit model predicts its own training ratings better than the prior would.
+    mean, _ = refitted.predict(x)
+    assert float(((mean - y) ** 2).mean()) < 0.1 * float(y.var())
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_hyperparameter_recovery(seed):
+    g = torch.Generator().manual_seed(seed)
+    n, lengthscale, signal, noise = 200, 0.15, 2.0, 0.3
+    x = torch.rand(n, 2, generator=g, dtype=D64)
+    K = plain_se(x, x, signal**2, lengthscale) + 1e-9 * torch.eye(n, dtype=D64)
+    f = torch.linalg.cholesky(K) @ torch.randn(n, generator=g, dtype=D64)
+    y = f + noise * torch.randn(n, generator=g, dtype=D64)
+    fitted = RewardGP(x, y).fit().hyperparameters()
+    assert fitted.signal_std == pytest.approx(signal, rel=0.25)
+    assert fitted.noise_std == pytest.approx(noise, rel=0.25)
+    # Isotropic in normalised units: each raw lengthscale is that times the dimension's range.
+    assert torch.allclose(fitted.lengthscale, torch.full((2,), lengthscale, dtype=D64), rtol=0.25)
+
+
+def test_ard_option_and_any_gpytorch_kernel(data):
+    x, y = data
+    ard = RewardGP(x, y, ard=True).fit()
+    assert ard.covar_module.base_kernel.lengthscale.shape[-1] == 3
+    matern = RewardGP(x, y, covar_module=ScaleKernel(MaternKernel(nu=2.5))).fit()
+    mean, std = matern.predict(x[:4])
+    assert mean.shape == (4,) and (std > 0).all()
+    assert float(((mean - y[:4]) ** 2).mean()) < float(y.var())
+
+
+@pytest.mark.parametrize(
+    ("outcomes", "ratings", "message"),
+    [
+        (
+            torch.zeros(3, 2, dtype=D64),
+            torch.tensor([0.0, math.nan, 1.0], dtype=D64),
+            "ratings must be finite; got nan at index 1",
+        ),
+        (
+            torch.zeros(3, 2, dtype=D64),
+            torch.tensor([0.0, math.inf, 1.0], dtype=D64),
+            "ratings must be finite; got inf",
+        ),
+        (torch.zeros(3, dtype=D64), torch.zeros(3, dtype=D64), "outcomes must have 2 dimensions; got shape \\(3,\\)"),
+        (torch.zeros(0, 2, dtype=D64), torch.zeros(0, dtype=D64), "outcomes must not be empty"),
+        (torch.zeros(3, 2, dtype=D64), torch.zeros(4, dtype=D64), "same length; got 3 and 4"),
+        (torch.zeros(3, 2, dtype=D64), torch.zeros(3, dtype=torch.float32), "ratings must have the dtype of outcomes"),
+        (torch.zeros(3, 2, dtype=D64), torch.zeros(3, 2, dtype=D64), "ratings must have shape"),
+        (torch.full((3, 2), math.nan, dtype=D64), torch.zeros(3, dtype=D64), "outcomes must be finite"),
+    ],
+)
+def test_bad_training_data_is_refused(outcomes, ratings, message):
+    with pytest.raises(ValueError, match=message):
+        RewardGP(outcomes, ratings)
+
+
+def test_bad_new_ratings_change_nothing(data):
+    x, y = data
+    model = RewardGP(x, y).fit()
+    state = {k: v.clone() for k, v in model.state_dict().items()}
+    with pytest.raises(ValueError, match="outcomes must have 3 columns"):
+        model.add_ratings(torch.zeros(1, 2, dtype=D64), torch.zeros(1, dtype=D64))
+    with pytest.raises(ValueError, match="ratings must be finite"):
+        model.add_ratings(torch.zeros(1, 3, dtype=D64), torch.tensor([math.nan], dtype=D64))
+    with pytest.raises(ValueError, match="dtype of the model's training outcomes"):
+        model.add_ratings(torch.zeros(1, 3), torch.zeros(1))
+    with pytest.raises(ValueError, match="outcomes must have 3 columns"):
+        model.predict(torch.zeros(2, 4, dtype=D64))
+    assert model.outcomes.shape == (25, 3)
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, state[k]), k
+
+
+def test_same_seed_same_fit(data):
+    x, y = data
+    a = RewardGP(x, y).fit().predict(x[:5])
+    b = RewardGP(x, y).fit().predict(x[:5])
+    assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
