@@ -1,0 +1,1 @@
+"""The upper-level policy over movement-primitive parameters and episodic contextual REPS."""

@@ -1,0 +1,1 @@
+"""Raters: the programmed noisy expert, a terminal rater and a web rater; the rating store."""
