@@ -1,0 +1,266 @@
+"""Episodic contextual relative entropy policy search (Peters et al. 2010; Kupcsik et al. 2013).
+
+Daniel et al. 2014, Table I, policy update: with rewards R_i of the sampled (s_i, omega_i),
+minimise the dual
+
+    g(eta, alpha) = eta eps + alpha^T phi_hat + eta log( sum_i q_i exp((R_i - alpha^T phi(s_i)) / eta) )
+
+over eta > 0 and alpha (q_i the normalised importance weights of the samples, 1/N for
+fresh ones; phi_hat the q-weighted mean feature), weight the samples by
+p_i ∝ q_i exp((R_i - V(s_i)) / eta), V(s) = alpha^T phi(s), and refit the policy by
+weighted maximum likelihood. At an interior optimum dg/deta = eps - KL(p || q), so the
+new sample distribution is exactly eps away from the old one.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from rewardgp._checks import as_tensor, check_finite
+from rewardgp.optim import OptimizeResult, Positive, minimize
+from rewardgp.policy.gaussian import LinearGaussianPolicy
+
+
+@dataclass(frozen=True)
+class REPSWeights:
+    """The solution of one REPS dual.
+
+    Attributes:
+        weights: ``n`` normalised sample weights p_i (sum to one).
+        eta: The temperature (in the units of the rewards given).
+        alpha: ``k`` value-function weights, V(s) = alpha^T phi(s) (reward units).
+        kl: ``KL(p || q)`` between the new and the old sample distributions.
+        dual: The optimiser's result on the standardised problem.
+    """
+
+    weights: Tensor
+    eta: float
+    alpha: Tensor
+    kl: float
+    dual: OptimizeResult
+
+
+@dataclass(frozen=True)
+class REPSUpdate:
+    """One policy update.
+
+    Attributes:
+        policy: The new policy.
+        weights: The REPS weights it was fitted with.
+        policy_kl: ``E_s KL(new || old)`` over the batch's contexts (Gaussian closed form).
+        entropy: The new policy's entropy.
+        entropy_scaled: Whether the entropy bound rescaled the covariance.
+    """
+
+    policy: LinearGaussianPolicy
+    weights: REPSWeights
+    policy_kl: float
+    entropy: float
+    entropy_scaled: bool
+
+
+def dual(eta: Tensor, alpha: Tensor, rewards: Tensor, features: Tensor, log_q: Tensor, epsilon: float) -> Tensor:
+    """The REPS dual g(eta, alpha), log-sum-exp stabilised.
+
+    Args:
+        eta: Scalar temperature, > 0.
+        alpha: ``k`` value weights.
+        rewards: ``n`` rewards.
+        features: ``n x k`` context features.
+        log_q: ``n`` log of the normalised sample weights q (``log(1/n)`` for fresh samples).
+        epsilon: The KL bound.
+    """
+    q = torch.exp(log_q)
+    phi_hat = q @ features
+    advantage = rewards - features @ alpha
+    return eta * epsilon + alpha @ phi_hat + eta * torch.logsumexp(log_q + advantage / eta, dim=0)
+
+
+def reps_weights(
+    rewards: Tensor,
+    features: Tensor,
+    *,
+    epsilon: float,
+    log_importance: Tensor | None = None,
+) -> REPSWeights:
+    """Solve the contextual REPS dual with the shared optimiser and return the sample weights.
+
+    Rewards are standardised first (the weights are invariant to that, with eta and alpha
+    scaled back), which keeps the dual well conditioned whatever the rating scale.
+
+    Args:
+        rewards: ``n`` rewards R_i.
+        features: ``n x k`` context features, constant first (the weights do not need
+            it, but ``alpha`` is reported in reward units only with it).
+        epsilon: The KL bound, > 0.
+        log_importance: ``n`` unnormalised log importance weights of reused samples
+            (``log pi_old(omega|s) - log behaviour(omega|s)``); ``None`` for fresh samples.
+    """
+    rewards = as_tensor("rewards", rewards, ndim=1)
+    features = as_tensor("features", features, ndim=2).to(rewards)
+    n = rewards.shape[0]
+    if features.shape[0] != n:
+        raise ValueError(f"features must have {n} rows like rewards; got {features.shape[0]}")
+    if n < 2:
+        raise ValueError(f"REPS needs at least 2 samples; got {n}")
+    if epsilon <= 0:
+        raise ValueError(f"epsilon must be > 0; got {epsilon}")
+    check_finite("rewards", rewards)
+    if log_importance is None:
+        log_q = torch.full((n,), -math.log(n), dtype=rewards.dtype, device=rewards.device)
+    else:
+        log_importance = as_tensor("log_importance", log_importance, ndim=1).to(rewards)
+        check_finite("log_importance", log_importance)
+        log_q = log_importance - torch.logsumexp(log_importance, 0)
+
+    shift = rewards.mean()
+    scale = rewards.std().clamp_min(1e-12) if n > 1 else torch.ones((), dtype=rewards.dtype)
+    r = (rewards - shift) / scale
+    k = features.shape[1]
+    init = {
+        "eta": torch.tensor(1.0, dtype=r.dtype, device=r.device),
+        "alpha": torch.zeros(k, dtype=r.dtype, device=r.device),
+    }
+    result = minimize(
+        lambda p: dual(p["eta"], p["alpha"], r, features, log_q, epsilon),
+        init,
+        constraints={"eta": Positive(lower=1e-8)},
+        max_iter=200,
+        tolerance_grad=1e-9,
+    )
+    eta, alpha = result.params["eta"], result.params["alpha"]
+    log_p = log_q + (r - features @ alpha) / eta
+    log_p = log_p - torch.logsumexp(log_p, 0)
+    p = torch.exp(log_p)
+    kl = float((p * (log_p - log_q)).sum())
+    # Back to reward units: R = shift + scale r, so eta and the non-constant alphas scale.
+    alpha_r = alpha * scale
+    if bool((features[:, 0] == 1).all()):
+        alpha_r[0] = alpha_r[0] + shift  # the constant feature absorbs the shift
+    return REPSWeights(weights=p.detach(), eta=float(eta * scale), alpha=alpha_r.detach(), kl=kl, dual=result)
+
+
+class EpisodicREPS:
+    """Episodic contextual REPS over a :class:`LinearGaussianPolicy`.
+
+    The remedies against covariance collapse with few samples in many dimensions (30
+    rollouts, 25-50 parameters), each measured in ``benchmarks/active_reward.py``:
+
+    - ``shrinkage``: ``Sigma = (1 - beta) Sigma_ML + beta Sigma_old`` (a covariance learning rate).
+    - ``covariance="diagonal"``: only per-parameter variances are re-estimated.
+    - ``entropy_bound``: the entropy may fall by at most this much per update (nats); a
+      covariance that falls further is scaled up to meet it, as MORE's entropy constraint.
+    - sample reuse: the caller passes the last iterations' samples with
+      :func:`mixture_log_importance` weights.
+
+    Args:
+        epsilon: The KL bound of each update.
+        ridge: Ridge on W in the weighted ML.
+        covariance: ``"full"`` or ``"diagonal"``.
+        shrinkage: beta above, in [0, 1].
+        entropy_bound: Largest entropy loss per update, or ``None``.
+        min_eigenvalue: Floor on Sigma's eigenvalues.
+    """
+
+    def __init__(
+        self,
+        *,
+        epsilon: float = 0.5,
+        ridge: float = 1e-6,
+        covariance: str = "full",
+        shrinkage: float = 0.0,
+        entropy_bound: float | None = None,
+        min_eigenvalue: float = 1e-10,
+    ) -> None:
+        if epsilon <= 0:
+            raise ValueError(f"epsilon must be > 0; got {epsilon}")
+        if entropy_bound is not None and entropy_bound < 0:
+            raise ValueError(f"entropy_bound must be >= 0 or None; got {entropy_bound}")
+        self.epsilon = epsilon
+        self.ridge = ridge
+        self.covariance = covariance
+        self.shrinkage = shrinkage
+        self.entropy_bound = entropy_bound
+        self.min_eigenvalue = min_eigenvalue
+
+    def update(
+        self,
+        policy: LinearGaussianPolicy,
+        features: Tensor,
+        parameters: Tensor,
+        rewards: Tensor,
+        *,
+        log_importance: Tensor | None = None,
+    ) -> REPSUpdate:
+        """One REPS iteration: the dual, the weights, the weighted ML fit, the entropy bound.
+
+        Args:
+            policy: The current policy (the one the KL bound is measured against).
+            features: ``n x k`` context features of the samples.
+            parameters: ``n x p`` their parameters.
+            rewards: ``n`` rewards (for active reward learning, the reward model's
+                posterior mean, never the true reward).
+            log_importance: ``n`` unnormalised log importance weights of the samples under
+                ``policy`` relative to the distribution that drew them.
+        """
+        solved = reps_weights(rewards, features, epsilon=self.epsilon, log_importance=log_importance)
+        new = policy.fit(
+            features,
+            parameters,
+            solved.weights,
+            ridge=self.ridge,
+            covariance=self.covariance,
+            shrinkage=self.shrinkage,
+            min_eigenvalue=self.min_eigenvalue,
+        )
+        scaled = False
+        if self.entropy_bound is not None:
+            target = policy.entropy() - self.entropy_bound
+            entropy = new.entropy()
+            if entropy < target:
+                factor = torch.exp(2 * (target - entropy) / new.parameter_dim)
+                new = LinearGaussianPolicy(weights=new.weights, covariance=new.covariance * factor)
+                scaled = True
+        return REPSUpdate(
+            policy=new,
+            weights=solved,
+            policy_kl=float(new.kl(policy, features)),
+            entropy=float(new.entropy()),
+            entropy_scaled=scaled,
+        )
+
+
+def mixture_log_importance(
+    target: LinearGaussianPolicy,
+    behaviours: Sequence[LinearGaussianPolicy],
+    counts: Sequence[int],
+    features: Tensor,
+    parameters: Tensor,
+) -> Tensor:
+    """``log target(omega|s) - log sum_j (n_j/n) behaviour_j(omega|s)`` for reused samples.
+
+    The samples of the last iterations are treated as drawn from the mixture of the
+    policies that drew them, weighted by how many each drew (deterministic mixture
+    importance sampling).
+
+    Args:
+        target: The current policy.
+        behaviours: The policies that drew the samples.
+        counts: How many samples each drew.
+        features: ``n x k`` features of all the samples.
+        parameters: ``n x p`` their parameters.
+    """
+    if len(behaviours) != len(counts) or not behaviours:
+        raise ValueError("behaviours and counts must be non-empty and of the same length")
+    n = sum(counts)
+    if features.shape[0] != n:
+        raise ValueError(f"features must have {n} rows (sum of counts); got {features.shape[0]}")
+    log_mix = torch.stack(
+        [b.log_prob(features, parameters) + math.log(c / n) for b, c in zip(behaviours, counts, strict=True)]
+    )
+    return target.log_prob(features, parameters) - torch.logsumexp(log_mix, 0)
