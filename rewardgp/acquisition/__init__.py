@@ -1,5 +1,6 @@
 """Query selection over the library of observed outcomes (Daniel et al. 2014, Table I)."""
 
+from rewardgp.acquisition.epd import ExpectedPolicyDivergence, weights_kl
 from rewardgp.acquisition.functions import (
     ACQUISITIONS,
     AcquisitionFactory,
@@ -14,6 +15,7 @@ from rewardgp.acquisition.selection import Query, Selection, select_query
 __all__ = [
     "ACQUISITIONS",
     "AcquisitionFactory",
+    "ExpectedPolicyDivergence",
     "GPHedge",
     "OutcomeLibrary",
     "Query",
@@ -22,4 +24,5 @@ __all__ = [
     "evaluate_on",
     "incumbent",
     "select_query",
+    "weights_kl",
 ]

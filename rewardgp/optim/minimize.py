@@ -189,12 +189,12 @@ def _lbfgs(
         loss.backward()
         return loss
 
-    optimizer.step(closure)
+    with torch.enable_grad():  # callers may sit inside no_grad (an acquisition function, say)
+        optimizer.step(closure)
+        # One more evaluation at the final point gives its exact value and gradient.
+        final = closure()
     state = optimizer.state[params[0]]
     iterations = int(state.get("n_iter", 0))
-
-    # One more evaluation at the final point gives its exact value and gradient.
-    final = closure()
     value = final.item()
     grad_max = max(float(p.grad.abs().max()) if p.grad is not None else 0.0 for p in params)
     evaluations = len(values)

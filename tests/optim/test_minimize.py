@@ -128,3 +128,9 @@ def test_budget_reached_is_not_convergence():
     result = minimize(lambda p: rosenbrock(p["x"]), init, max_iter=3)
     assert not result.converged
     assert "budget" in result.reason
+
+
+def test_works_inside_no_grad():
+    with torch.no_grad():
+        result = minimize(lambda p: ((p["x"] - 3) ** 2).sum(), {"x": torch.zeros(2, dtype=torch.float64)})
+    assert torch.allclose(result.params["x"], torch.full((2,), 3.0, dtype=torch.float64))
