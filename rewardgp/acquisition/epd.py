@@ -19,7 +19,8 @@ from botorch.acquisition import AcquisitionFunction
 from botorch.models.model import Model
 from torch import Tensor
 
-#: Maps ``n`` rewards of the batch to its ``n`` normalised policy-update weights.
+#: Maps ``b x n`` reward hypotheses for the batch to ``b x n`` normalised policy-update
+#: weights, one row each (e.g. REPS's :func:`~rewardgp.policy.reps_weights_batch`).
 WeightsFn = Callable[[Tensor], Tensor]
 
 
@@ -35,8 +36,8 @@ class ExpectedPolicyDivergence(AcquisitionFunction):
     Args:
         model: The reward GP (it must support ``condition_on_observations``).
         outcomes: ``n x d`` outcomes of the rollouts the policy update weighs.
-        weights_fn: The policy update's weighting, e.g. REPS's
-            ``lambda r: reps_weights(r, features, epsilon=eps).weights``.
+        weights_fn: The policy update's weighting of ``b x n`` rewards, e.g.
+            ``lambda r: reps_weights_batch(r, features, epsilon=eps)``.
     """
 
     def __init__(self, model: Model, *, outcomes: Tensor, weights_fn: WeightsFn) -> None:
@@ -47,7 +48,7 @@ class ExpectedPolicyDivergence(AcquisitionFunction):
         self.weights_fn = weights_fn
         with torch.no_grad():
             rewards = model.posterior(outcomes).mean.squeeze(-1)
-        self.current_weights = weights_fn(rewards)
+        self.current_weights = weights_fn(rewards.unsqueeze(0))[0]
 
     def forward(self, X: Tensor) -> Tensor:
         if X.dim() != 3 or X.shape[-2] != 1:
@@ -59,6 +60,6 @@ class ExpectedPolicyDivergence(AcquisitionFunction):
             points = torch.cat([mean - std, mean + std])  # 2b x 1 x 1
             fantasy = self.model.condition_on_observations(torch.cat([X, X]), points)
             rewards = fantasy.posterior(self.outcomes).mean.squeeze(-1)  # 2b x n
-        kl = torch.stack([weights_kl(self.weights_fn(r), self.current_weights) for r in rewards])
+        kl = weights_kl(self.weights_fn(rewards), self.current_weights)
         b = X.shape[0]
         return 0.5 * (kl[:b] + kl[b:])

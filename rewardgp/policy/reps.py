@@ -65,20 +65,70 @@ class REPSUpdate:
 
 
 def dual(eta: Tensor, alpha: Tensor, rewards: Tensor, features: Tensor, log_q: Tensor, epsilon: float) -> Tensor:
-    """The REPS dual g(eta, alpha), log-sum-exp stabilised.
+    """The REPS dual g(eta, alpha), log-sum-exp stabilised; batched over leading dimensions.
 
     Args:
-        eta: Scalar temperature, > 0.
-        alpha: ``k`` value weights.
-        rewards: ``n`` rewards.
+        eta: ``...`` temperatures, > 0.
+        alpha: ``... x k`` value weights.
+        rewards: ``... x n`` rewards.
         features: ``n x k`` context features.
         log_q: ``n`` log of the normalised sample weights q (``log(1/n)`` for fresh samples).
         epsilon: The KL bound.
+
+    Returns:
+        ``...`` dual values.
     """
-    q = torch.exp(log_q)
-    phi_hat = q @ features
-    advantage = rewards - features @ alpha
-    return eta * epsilon + alpha @ phi_hat + eta * torch.logsumexp(log_q + advantage / eta, dim=0)
+    phi_hat = torch.exp(log_q) @ features
+    advantage = rewards - alpha @ features.T
+    return eta * epsilon + alpha @ phi_hat + eta * torch.logsumexp(log_q + advantage / eta.unsqueeze(-1), dim=-1)
+
+
+def _check_batch(
+    rewards: Tensor, features: Tensor, epsilon: float, log_importance: Tensor | None
+) -> tuple[Tensor, Tensor, Tensor]:
+    features = as_tensor("features", features, ndim=2).to(rewards)
+    n = rewards.shape[-1]
+    if features.shape[0] != n:
+        raise ValueError(f"features must have {n} rows like rewards; got {features.shape[0]}")
+    if n < 2:
+        raise ValueError(f"REPS needs at least 2 samples; got {n}")
+    if epsilon <= 0:
+        raise ValueError(f"epsilon must be > 0; got {epsilon}")
+    check_finite("rewards", rewards)
+    if log_importance is None:
+        log_q = torch.full((n,), -math.log(n), dtype=rewards.dtype, device=rewards.device)
+    else:
+        log_importance = as_tensor("log_importance", log_importance, ndim=1).to(rewards)
+        if log_importance.shape[0] != n:
+            raise ValueError(f"log_importance must have length {n}; got {log_importance.shape[0]}")
+        check_finite("log_importance", log_importance)
+        log_q = log_importance - torch.logsumexp(log_importance, 0)
+    return rewards, features, log_q
+
+
+def _solve(
+    rewards: Tensor, features: Tensor, log_q: Tensor, epsilon: float
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, OptimizeResult]:
+    """Minimise the sum of the independent duals of a ``b x n`` batch of standardised rewards."""
+    shift = rewards.mean(-1, keepdim=True)
+    scale = rewards.std(-1, keepdim=True).clamp_min(1e-12)
+    r = (rewards - shift) / scale
+    b, k = r.shape[0], features.shape[1]
+    init = {
+        "eta": torch.ones(b, dtype=r.dtype, device=r.device),
+        "alpha": torch.zeros(b, k, dtype=r.dtype, device=r.device),
+    }
+    result = minimize(
+        lambda p: dual(p["eta"], p["alpha"], r, features, log_q, epsilon).sum(),
+        init,
+        constraints={"eta": Positive(lower=1e-8)},
+        max_iter=200,
+        tolerance_grad=1e-9,
+    )
+    eta, alpha = result.params["eta"], result.params["alpha"]
+    log_p = log_q + (r - alpha @ features.T) / eta.unsqueeze(-1)
+    log_p = log_p - torch.logsumexp(log_p, -1, keepdim=True)
+    return log_p, eta, alpha, shift, scale, result
 
 
 def reps_weights(
@@ -102,47 +152,40 @@ def reps_weights(
             (``log pi_old(omega|s) - log behaviour(omega|s)``); ``None`` for fresh samples.
     """
     rewards = as_tensor("rewards", rewards, ndim=1)
-    features = as_tensor("features", features, ndim=2).to(rewards)
-    n = rewards.shape[0]
-    if features.shape[0] != n:
-        raise ValueError(f"features must have {n} rows like rewards; got {features.shape[0]}")
-    if n < 2:
-        raise ValueError(f"REPS needs at least 2 samples; got {n}")
-    if epsilon <= 0:
-        raise ValueError(f"epsilon must be > 0; got {epsilon}")
-    check_finite("rewards", rewards)
-    if log_importance is None:
-        log_q = torch.full((n,), -math.log(n), dtype=rewards.dtype, device=rewards.device)
-    else:
-        log_importance = as_tensor("log_importance", log_importance, ndim=1).to(rewards)
-        check_finite("log_importance", log_importance)
-        log_q = log_importance - torch.logsumexp(log_importance, 0)
-
-    shift = rewards.mean()
-    scale = rewards.std().clamp_min(1e-12) if n > 1 else torch.ones((), dtype=rewards.dtype)
-    r = (rewards - shift) / scale
-    k = features.shape[1]
-    init = {
-        "eta": torch.tensor(1.0, dtype=r.dtype, device=r.device),
-        "alpha": torch.zeros(k, dtype=r.dtype, device=r.device),
-    }
-    result = minimize(
-        lambda p: dual(p["eta"], p["alpha"], r, features, log_q, epsilon),
-        init,
-        constraints={"eta": Positive(lower=1e-8)},
-        max_iter=200,
-        tolerance_grad=1e-9,
-    )
-    eta, alpha = result.params["eta"], result.params["alpha"]
-    log_p = log_q + (r - features @ alpha) / eta
-    log_p = log_p - torch.logsumexp(log_p, 0)
+    rewards, features, log_q = _check_batch(rewards, features, epsilon, log_importance)
+    log_p, eta, alpha, shift, scale, result = _solve(rewards.unsqueeze(0), features, log_q, epsilon)
+    log_p, shift, scale = log_p[0], shift[0, 0], scale[0, 0]
     p = torch.exp(log_p)
     kl = float((p * (log_p - log_q)).sum())
     # Back to reward units: R = shift + scale r, so eta and the non-constant alphas scale.
-    alpha_r = alpha * scale
+    alpha_r = alpha[0] * scale
     if bool((features[:, 0] == 1).all()):
         alpha_r[0] = alpha_r[0] + shift  # the constant feature absorbs the shift
-    return REPSWeights(weights=p.detach(), eta=float(eta * scale), alpha=alpha_r.detach(), kl=kl, dual=result)
+    return REPSWeights(weights=p.detach(), eta=float(eta[0] * scale), alpha=alpha_r.detach(), kl=kl, dual=result)
+
+
+def reps_weights_batch(
+    rewards: Tensor,
+    features: Tensor,
+    *,
+    epsilon: float,
+    log_importance: Tensor | None = None,
+) -> Tensor:
+    """The sample weights of ``b`` independent REPS duals at once (for EPD's fantasies).
+
+    Args:
+        rewards: ``b x n`` rewards, one row per reward hypothesis.
+        features: ``n x k`` context features.
+        epsilon: The KL bound.
+        log_importance: ``n`` log importance weights, as in :func:`reps_weights`.
+
+    Returns:
+        ``b x n`` normalised weights.
+    """
+    rewards = as_tensor("rewards", rewards, ndim=2)
+    rewards, features, log_q = _check_batch(rewards, features, epsilon, log_importance)
+    log_p, *_ = _solve(rewards, features, log_q, epsilon)
+    return torch.exp(log_p).detach()
 
 
 class EpisodicREPS:

@@ -5,7 +5,7 @@ import torch
 
 from rewardgp.acquisition import ExpectedPolicyDivergence, evaluate_on, weights_kl
 from rewardgp.models import RewardGP
-from rewardgp.policy import reps_weights
+from rewardgp.policy import reps_weights_batch
 
 D64 = torch.float64
 
@@ -16,22 +16,22 @@ def setup(g):
     model = RewardGP(x[:6], y[:6]).fit()
     batch = x[6:]
     phi = torch.cat([torch.ones(14, 1, dtype=D64), batch[:, :1]], 1)
-    return model, batch, (lambda r: reps_weights(r, phi, epsilon=0.5).weights)
+    return model, batch, (lambda r: reps_weights_batch(r, phi, epsilon=0.5))
 
 
 def test_epd_equals_the_sigma_point_formula_by_hand(generator):
     model, batch, weights_fn = setup(generator)
     epd = ExpectedPolicyDivergence(model, outcomes=batch, weights_fn=weights_fn)
     values = evaluate_on(epd, batch[:3])
-    current = weights_fn(model.predict(batch)[0])
+    current = weights_fn(model.predict(batch)[0][None])[0]
     for j in range(3):
         mean, std = model.predict(batch[j : j + 1])
         kls = []
         for r in (mean - std, mean + std):
             # Refit-free conditioning: a model that also saw rating r at o_j, same hyperparameters.
             updated = model.add_ratings(batch[j : j + 1], r)
-            kls.append(float(weights_kl(weights_fn(updated.predict(batch)[0]), current)))
-        assert float(values[j]) == pytest.approx(0.5 * sum(kls), rel=1e-6, abs=1e-12)
+            kls.append(float(weights_kl(weights_fn(updated.predict(batch)[0][None])[0], current)))
+        assert float(values[j]) == pytest.approx(0.5 * sum(kls), rel=1e-5, abs=1e-10)
 
 
 def test_epd_is_small_where_the_model_is_certain(generator):

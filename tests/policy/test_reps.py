@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from rewardgp.policy.gaussian import LinearGaussianPolicy
-from rewardgp.policy.reps import EpisodicREPS, dual, mixture_log_importance, reps_weights
+from rewardgp.policy.reps import EpisodicREPS, dual, mixture_log_importance, reps_weights, reps_weights_batch
 
 D64 = torch.float64
 
@@ -129,3 +129,12 @@ def test_bad_input(generator):
         reps_weights(rewards, phi[:5], epsilon=0.5)
     with pytest.raises(ValueError, match="epsilon must be > 0"):
         EpisodicREPS(epsilon=-1)
+
+
+def test_batched_duals_equal_one_at_a_time(generator):
+    phi, _ = batch(generator, n=15)
+    rewards = torch.randn(4, 15, generator=generator, dtype=D64)
+    together = reps_weights_batch(rewards, phi, epsilon=0.3)
+    for j in range(4):
+        alone = reps_weights(rewards[j], phi, epsilon=0.3).weights
+        assert torch.allclose(together[j], alone, atol=1e-7)

@@ -1,0 +1,429 @@
+"""Active reward learning (Daniel et al. 2014, Table I): the loop.
+
+Per iteration: sample contexts and parameters from the policy, execute them, add their
+outcomes to the library; then the reward update (nominate o+ by the acquisition function
+and ask the rater while the lambda rule says so, refitting the GP after each rating); then
+the REPS policy update on the GP's posterior mean. The robot never sees the true reward:
+only the oracle variant (``acquisition="oracle"``) updates on it, as a ceiling.
+
+Which outcomes are candidates. The paper's "library of observed outcomes" leaves open
+whether o+ is sought among all outcomes so far or only among the rollouts the next policy
+update will weigh. Both are here (``candidates="all"`` is the rule as written,
+``"current"`` restricts it to this iteration's rollouts), and ``top_k`` applies the lambda
+test to the best k of the acquisition instead of the argmax alone;
+``benchmarks/active_reward.py`` measures them and the default is the best (see the README).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import torch
+from botorch.acquisition import AcquisitionFunction
+from torch import Tensor
+
+from rewardgp.acquisition import (
+    ExpectedPolicyDivergence,
+    GPHedge,
+    OutcomeLibrary,
+    acquisition_factory,
+    incumbent,
+    select_query,
+)
+from rewardgp.models import RewardGP
+from rewardgp.policy import EpisodicREPS, LinearGaussianPolicy, mixture_log_importance, reps_weights_batch
+from rewardgp.tasks.base import EpisodicTask, Rollouts
+
+ACQUISITION_CHOICES = ("pi", "ei", "ucb", "hedge", "epd", "random", "all", "oracle")
+CANDIDATE_CHOICES = ("all", "current")
+
+
+@dataclass(frozen=True)
+class ActiveConfig:
+    """How the loop learns. Defaults are the configuration the benchmark shows best.
+
+    Attributes:
+        acquisition: ``pi``, ``ei``, ``ucb``, ``hedge``, ``epd``, ``random`` (a random
+            nominee, same lambda rule), ``all`` (rate every rollout) or ``oracle`` (REPS on
+            the true reward, no ratings).
+        threshold: lambda: ask only if sigma(o+)/sigma_n > lambda.
+        candidates: ``"current"`` (this iteration's rollouts) or ``"all"`` (the library).
+        top_k: The lambda test looks at the k best nominees, not just the argmax.
+        rollouts_per_iteration: N, rollouts sampled per policy update.
+        max_queries_per_iteration: A cap on questions per iteration.
+        initial_ratings: Random rollouts of the first iteration rated before a GP exists.
+        ucb_beta: UCB's beta.
+        hedge_eta: GP-Hedge's learning rate.
+        epsilon: REPS's KL bound.
+        reuse: Iterations of samples each policy update weighs (1: only the fresh ones).
+        covariance: ``"full"`` or ``"diagonal"`` covariance re-estimation.
+        shrinkage: Covariance learning rate complement (0: plain weighted ML).
+        entropy_bound: Largest entropy loss per update (nats), or ``None``.
+        ard: One GP lengthscale per outcome dimension.
+        eval_rollouts: Fresh rollouts per evaluation of the true return.
+    """
+
+    acquisition: str = "ucb"
+    threshold: float = 1.5
+    candidates: str = "current"
+    top_k: int = 1
+    rollouts_per_iteration: int = 30
+    max_queries_per_iteration: int = 5
+    initial_ratings: int = 2
+    ucb_beta: float = 2.0
+    hedge_eta: float = 1.0
+    epsilon: float = 0.5
+    reuse: int = 1
+    covariance: str = "full"
+    shrinkage: float = 0.0
+    entropy_bound: float | None = None
+    ard: bool = False
+    eval_rollouts: int = 100
+
+    def __post_init__(self) -> None:
+        if self.acquisition not in ACQUISITION_CHOICES:
+            raise ValueError(f"acquisition must be one of {ACQUISITION_CHOICES}; got {self.acquisition!r}")
+        if self.candidates not in CANDIDATE_CHOICES:
+            raise ValueError(f"candidates must be one of {CANDIDATE_CHOICES}; got {self.candidates!r}")
+        if self.threshold < 0:
+            raise ValueError(f"threshold must be >= 0; got {self.threshold}")
+        for name in ("top_k", "rollouts_per_iteration", "reuse", "eval_rollouts"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1; got {getattr(self, name)}")
+        if self.rollouts_per_iteration < 2:
+            raise ValueError(f"rollouts_per_iteration must be >= 2; got {self.rollouts_per_iteration}")
+        if self.initial_ratings < 2 and self.acquisition != "oracle":
+            raise ValueError(f"initial_ratings must be >= 2 (a GP needs two ratings); got {self.initial_ratings}")
+        if self.max_queries_per_iteration < 0:
+            raise ValueError(f"max_queries_per_iteration must be >= 0; got {self.max_queries_per_iteration}")
+
+
+@dataclass(frozen=True)
+class Rating:
+    """One answer of the rater.
+
+    Attributes:
+        iteration: The iteration in which it was asked.
+        rollout_id: The rated rollout.
+        value: The rating (``nan`` if the rater skipped it).
+        acquisition_value: u(o+) when it was nominated (``nan`` for initial and ``all`` ratings).
+        ratio: sigma(o+)/sigma_n when it was asked (``nan`` likewise).
+        kind: ``"initial"``, ``"query"`` or ``"all"``.
+    """
+
+    iteration: int
+    rollout_id: int
+    value: float
+    acquisition_value: float = math.nan
+    ratio: float = math.nan
+    kind: str = "query"
+
+
+@dataclass
+class IterationStats:
+    """What one iteration did, for logging."""
+
+    iteration: int
+    queries: int
+    new_ratings: int
+    predicted_return: float
+    true_return: float | None
+    eta: float
+    reps_kl: float
+    policy_kl: float
+    entropy: float
+    entropy_scaled: bool
+    stop_reason: str
+    hyperparameters: dict[str, float] = field(default_factory=dict)
+
+
+class ActiveRewardLearner:
+    """The loop of Table I over a task, a rater and an upper-level policy.
+
+    Args:
+        task: The episodic task (never asked for its true reward except by the oracle,
+            the evaluation and a programmed rater).
+        rater: Something with ``rate(rollouts) -> n ratings`` (``nan`` = skipped).
+        config: The loop's configuration.
+        seed: Seeds the learning generator; the evaluation uses its own fixed stream.
+    """
+
+    def __init__(self, task: EpisodicTask, rater: Any, config: ActiveConfig, *, seed: int = 0) -> None:
+        self.task = task
+        self.rater = rater
+        self.config = config
+        self.seed = seed
+        self.generator = torch.Generator().manual_seed(seed)
+        W0, Sigma0 = task.initial_policy()
+        self.policy = LinearGaussianPolicy(weights=W0, covariance=Sigma0)
+        self.reps = EpisodicREPS(
+            epsilon=config.epsilon,
+            covariance=config.covariance,
+            shrinkage=config.shrinkage,
+            entropy_bound=config.entropy_bound,
+        )
+        self.library = OutcomeLibrary(task.outcome_dim, dtype=W0.dtype, device=W0.device)
+        self.rollouts: Rollouts | None = None
+        self.model: RewardGP | None = None
+        self.hedge = GPHedge(eta=config.hedge_eta, generator=self.generator) if config.acquisition == "hedge" else None
+        self.ratings: list[Rating] = []
+        self.skipped: set[int] = set()
+        self.batches: list[tuple[LinearGaussianPolicy, Tensor]] = []  # (policy that drew, library indices)
+        self.iteration = 0
+        self._eval_contexts = task.sample_contexts(
+            config.eval_rollouts, generator=torch.Generator().manual_seed(10_007 + seed)
+        )
+
+    # ------------------------------------------------------------------ queries
+    @property
+    def num_queries(self) -> int:
+        """Questions asked so far (skipped ones included)."""
+        return len(self.ratings)
+
+    def _ask(self, indices: Tensor, *, kind: str, selection: Any = None) -> int:
+        """Ask the rater about library entries; every answer is recorded before use."""
+        rollouts = self.rollouts[self.library.rollout_ids[indices]]
+        values = torch.as_tensor(self.rater.rate(rollouts), dtype=self.library.dtype).reshape(-1)
+        if values.shape[0] != indices.numel():
+            raise ValueError(f"the rater returned {values.shape[0]} ratings for {indices.numel()} rollouts")
+        given = 0
+        for j, index in enumerate(indices.tolist()):
+            value = float(values[j])
+            q = selection.query if selection is not None else None
+            self.ratings.append(
+                Rating(
+                    iteration=self.iteration,
+                    rollout_id=int(self.library.rollout_ids[index]),
+                    value=value,
+                    acquisition_value=q.acquisition_value if q is not None else math.nan,
+                    ratio=q.ratio if q is not None else math.nan,
+                    kind=kind,
+                )
+            )
+            if math.isnan(value):
+                self.skipped.add(index)
+            else:
+                self.library.rate(index, value)
+                given += 1
+        return given
+
+    def _refit(self) -> None:
+        outcomes, ratings = self.library.rated_data()
+        if outcomes.shape[0] < 2:
+            return
+        if self.model is None:
+            self.model = RewardGP(outcomes, ratings, ard=self.config.ard).fit()
+            return
+        # A fresh model on all ratings warm-started from the last hyperparameters: the
+        # model is a function of (ratings, previous hyperparameters), so a resumed run
+        # rebuilds exactly the same one.
+        previous = self.model
+        try:
+            self.model = previous._rebuild(outcomes, ratings).fit()
+        except Exception:  # a failed refit keeps the previous hyperparameters
+            self.model = previous._rebuild(outcomes, ratings)
+            self.model.eval()
+
+    def _acquisition(self, candidates: Tensor, weights_fn: Any) -> AcquisitionFunction:
+        name = self.config.acquisition
+        model = self.model
+        best = incumbent(model, self.library.rated_data()[0])
+        if name in ("pi", "ei", "ucb"):
+            return acquisition_factory(name, beta=self.config.ucb_beta)(model, best)
+        if name == "hedge":
+            return self.hedge.choose(model, self.library.outcomes[candidates], best)
+        if name == "epd":
+            return ExpectedPolicyDivergence(
+                model, outcomes=self.library.outcomes[self._batch_indices()], weights_fn=weights_fn
+            )
+        if name == "random":
+            return _RandomScores(model, self.generator)
+        raise AssertionError(name)
+
+    def _candidates(self) -> Tensor:
+        mask = torch.ones(len(self.library), dtype=torch.bool)
+        if self.config.candidates == "current":
+            mask &= self.library.iterations == self.iteration
+        if self.skipped:
+            mask[list(self.skipped)] = False
+        return mask
+
+    def _reward_update(self, weights_fn: Any) -> tuple[int, int, str]:
+        cfg = self.config
+        asked = new = 0
+        current = (self.library.iterations == self.iteration).nonzero().squeeze(-1)
+        if cfg.acquisition == "all":
+            todo = current[~self.library.rated[current]]
+            new += self._ask(todo, kind="all")
+            self._refit()
+            return todo.numel(), new, "all rated"
+        if self.model is None:
+            pick = current[torch.randperm(current.numel(), generator=self.generator)[: cfg.initial_ratings]]
+            new += self._ask(pick, kind="initial")
+            asked += pick.numel()
+            self._refit()
+            if self.model is None:
+                return asked, new, "too few ratings for a GP"
+        reason = "query budget"
+        for _ in range(cfg.max_queries_per_iteration):
+            candidates = self._candidates()
+            acquisition = self._acquisition(candidates, weights_fn)
+            selection = select_query(
+                self.model, self.library, acquisition, threshold=cfg.threshold, candidates=candidates, top_k=cfg.top_k
+            )
+            if selection.query is None:
+                reason = selection.reason
+                break
+            new += self._ask(torch.tensor([selection.query.index]), kind="query", selection=selection)
+            asked += 1
+            self._refit()
+            if self.hedge is not None:
+                self.hedge.update(self.model)
+        return asked, new, reason
+
+    # ------------------------------------------------------------------ policy
+    def _batch_indices(self) -> Tensor:
+        return torch.cat([indices for _, indices in self.batches[-self.config.reuse :]])
+
+    def _features_and_parameters(self, indices: Tensor) -> tuple[Tensor, Tensor]:
+        rollouts = self.rollouts[self.library.rollout_ids[indices]]
+        return self.task.context_features(rollouts.contexts), rollouts.parameters
+
+    def _log_importance(self, indices: Tensor) -> Tensor | None:
+        recent = self.batches[-self.config.reuse :]
+        if len(recent) == 1:
+            return None
+        features, parameters = self._features_and_parameters(indices)
+        return mixture_log_importance(
+            self.policy, [b for b, _ in recent], [i.numel() for _, i in recent], features, parameters
+        )
+
+    def rewards_for(self, indices: Tensor) -> Tensor:
+        """The rewards the policy update uses: the GP mean (the true reward for the oracle)."""
+        if self.config.acquisition == "oracle":
+            return self.task.true_reward(self.rollouts[self.library.rollout_ids[indices]])
+        return self.model.predict(self.library.outcomes[indices])[0]
+
+    # ------------------------------------------------------------------ the loop
+    def step(self) -> IterationStats:
+        """One iteration of Table I."""
+        cfg = self.config
+        contexts = self.task.sample_contexts(cfg.rollouts_per_iteration, generator=self.generator)
+        features = self.task.context_features(contexts)
+        parameters = self.policy.sample(features, generator=self.generator)
+        batch = self.task.execute(contexts, parameters)
+        start = int(self.library.rollout_ids.max()) + 1 if len(self.library) else 0
+        ids = torch.arange(start, start + len(batch))
+        indices = self.library.add(batch.outcomes.to(self.library.dtype), iteration=self.iteration, rollout_ids=ids)
+        self.rollouts = batch if self.rollouts is None else Rollouts.cat([self.rollouts, batch])
+        self.batches.append((self.policy, indices))
+        self.batches = self.batches[-cfg.reuse :]
+
+        weigh = self._batch_indices()
+        weigh_features, weigh_parameters = self._features_and_parameters(weigh)
+        log_importance = self._log_importance(weigh)
+
+        def weights_fn(rewards: Tensor) -> Tensor:
+            return reps_weights_batch(rewards, weigh_features, epsilon=cfg.epsilon, log_importance=log_importance)
+
+        if cfg.acquisition == "oracle":
+            new, reason = 0, "oracle"
+        else:
+            _, new, reason = self._reward_update(weights_fn)
+        rewards = self.rewards_for(weigh)
+        update = self.reps.update(self.policy, weigh_features, weigh_parameters, rewards, log_importance=log_importance)
+        self.policy = update.policy
+        hyper: dict[str, float] = {}
+        if self.model is not None:
+            h = self.model.hyperparameters()
+            hyper = {
+                "signal_std": h.signal_std,
+                "noise_std": h.noise_std,
+                "lengthscale_mean": float(h.lengthscale.mean()),
+            }
+        stats = IterationStats(
+            iteration=self.iteration,
+            queries=self.num_queries,
+            new_ratings=new,
+            predicted_return=float(rewards[-len(batch) :].mean()),
+            true_return=None,
+            eta=update.weights.eta,
+            reps_kl=update.weights.kl,
+            policy_kl=update.policy_kl,
+            entropy=update.entropy,
+            entropy_scaled=update.entropy_scaled,
+            stop_reason=reason,
+            hyperparameters=hyper,
+        )
+        self.iteration += 1
+        return stats
+
+    def evaluate(self, policy: LinearGaussianPolicy | None = None) -> float:
+        """Mean true reward of ``policy`` (default: the current one) over fresh rollouts.
+
+        The contexts and the sampling noise come from a fixed evaluation stream, the same at
+        every call, so that returns of different policies are compared on common random
+        numbers and the learning stream is never touched.
+        """
+        policy = policy or self.policy
+        g = torch.Generator().manual_seed(20_011 + self.seed)
+        features = self.task.context_features(self._eval_contexts)
+        with torch.no_grad():
+            rollouts = self.task.execute(self._eval_contexts, policy.sample(features, generator=g))
+            return float(self.task.true_reward(rollouts).mean())
+
+    # ------------------------------------------------------------------ checkpoints
+    def state_dict(self) -> dict[str, Any]:
+        """Everything a resumed run needs to continue exactly as an uninterrupted one."""
+        return {
+            "config": asdict(self.config),
+            "seed": self.seed,
+            "iteration": self.iteration,
+            "generator": self.generator.get_state(),
+            "policy": (self.policy.weights, self.policy.covariance),
+            "library": self.library.state_dict(),
+            "rollouts": self.rollouts,
+            "model": None if self.model is None else self.model.state_dict(),
+            "hedge": None if self.hedge is None else self.hedge.state_dict(),
+            "ratings": [asdict(r) for r in self.ratings],
+            "skipped": sorted(self.skipped),
+            "batches": [((b.weights, b.covariance), i) for b, i in self.batches],
+            "rater": self.rater.state_dict() if hasattr(self.rater, "state_dict") else None,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore a :meth:`state_dict`; the config must match."""
+        if state["config"] != asdict(self.config):
+            raise ValueError("the checkpoint was written with another configuration; start a new run_dir")
+        self.seed = state["seed"]
+        self.iteration = state["iteration"]
+        self.generator.set_state(state["generator"])
+        self.policy = LinearGaussianPolicy(*state["policy"])
+        self.library = OutcomeLibrary.from_state_dict(state["library"])
+        self.rollouts = state["rollouts"]
+        self.model = None
+        if state["model"] is not None:
+            outcomes, ratings = self.library.rated_data()
+            self.model = RewardGP(outcomes, ratings, ard=self.config.ard)
+            self.model.load_state_dict(state["model"])
+            self.model.eval()
+        if self.hedge is not None and state["hedge"] is not None:
+            self.hedge.load_state_dict(state["hedge"])
+        self.ratings = [Rating(**r) for r in state["ratings"]]
+        self.skipped = set(state["skipped"])
+        self.batches = [(LinearGaussianPolicy(*p), i) for p, i in state["batches"]]
+        if state.get("rater") is not None and hasattr(self.rater, "load_state_dict"):
+            self.rater.load_state_dict(state["rater"])
+
+
+class _RandomScores(AcquisitionFunction):
+    """The ``random`` baseline: i.i.d. uniform scores, so the nominee is a random candidate."""
+
+    def __init__(self, model: Any, generator: torch.Generator) -> None:
+        super().__init__(model)
+        self._generator = generator
+
+    def forward(self, X: Tensor) -> Tensor:
+        return torch.rand(X.shape[0], generator=self._generator, dtype=X.dtype).to(X.device)

@@ -1,0 +1,64 @@
+"""A small contextual task for loop tests: outcomes are the distance to a context-dependent target.
+
+omega in R^3, context s in [-1, 1], phi(s) = (1, s); the outcome is o = omega - A phi(s) and
+the true reward -||o||^2, so the optimal policy mean is W = A and its return is minus the
+trace of the policy covariance.
+"""
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import matplotlib.pyplot as plt
+import torch
+
+from rewardgp.tasks.base import EpisodicTask, Rollouts
+
+A = torch.tensor([[1.0, 0.5], [-0.5, 1.0], [0.8, -0.3]], dtype=torch.float64)
+
+
+class ToyTask(EpisodicTask):
+    context_dim = 1
+    parameter_dim = 3
+    outcome_dim = 3
+
+    def sample_contexts(self, n, *, generator):
+        return 2 * torch.rand(n, 1, generator=generator, dtype=torch.float64) - 1
+
+    def context_features(self, contexts):
+        return torch.cat([torch.ones_like(contexts), contexts], 1)
+
+    def initial_policy(self):
+        return torch.zeros(3, 2, dtype=torch.float64), 0.5 * torch.eye(3, dtype=torch.float64)
+
+    def execute(self, contexts, parameters):
+        outcomes = parameters - self.context_features(contexts) @ A.T
+        return Rollouts(contexts=contexts, parameters=parameters, outcomes=outcomes)
+
+    def true_reward(self, rollouts):
+        return -(rollouts.outcomes**2).sum(-1)
+
+    def plot(self, rollouts, *, ax=None):
+        fig = plt.figure() if ax is None else ax.figure
+        (ax or fig.gca()).scatter(rollouts.outcomes[:, 0], rollouts.outcomes[:, 1])
+        return fig
+
+
+class NoisyRater:
+    """rating = true reward + N(0, 0.05^2), from its own generator (state saved in checkpoints)."""
+
+    def __init__(self, task, seed=0):
+        self.task = task
+        self.generator = torch.Generator().manual_seed(seed)
+        self.asked = []
+
+    def rate(self, rollouts):
+        r = self.task.true_reward(rollouts)
+        self.asked.append(rollouts.outcomes.clone())
+        return r + 0.05 * torch.randn(r.shape, generator=self.generator, dtype=r.dtype)
+
+    def state_dict(self):
+        return {"generator": self.generator.get_state()}
+
+    def load_state_dict(self, state):
+        self.generator.set_state(state["generator"])

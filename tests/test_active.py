@@ -1,0 +1,180 @@
+import json
+import math
+
+import pytest
+import torch
+from _toy import NoisyRater, ToyTask
+
+from rewardgp.active import ActiveConfig, ActiveRewardLearner
+from rewardgp.experiment import ratings_to_close, run_experiment
+
+
+def config(**kw):
+    base = {"rollouts_per_iteration": 20, "eval_rollouts": 50, "threshold": 1.0}
+    base.update(kw)
+    return ActiveConfig(**base)
+
+
+def test_the_loop_learns_from_a_few_ratings(tmp_path):
+    task = ToyTask()
+    summary = run_experiment(
+        task, NoisyRater(task), config(), seed=0, iterations=15, run_dir=tmp_path, progress=False, plot_every=0
+    )
+    assert summary["true_return"] > summary["initial_true_return"] + 0.6 * (
+        summary["oracle_true_return"] - summary["initial_true_return"]
+    )
+    assert summary["gap_closed"] > 0.6
+    assert summary["queries"] < 15 * 20 / 2  # far fewer ratings than rollouts
+    for name in ("summary.json", "history.json", "checkpoint.pt", "oracle/checkpoint.pt"):
+        assert (tmp_path / name).exists()
+    assert list((tmp_path / "tb").glob("events.out.tfevents.*"))
+
+
+def test_rewards_come_from_the_model_not_the_true_reward():
+    task = ToyTask()
+    learner = ActiveRewardLearner(task, NoisyRater(task), config(), seed=1)
+    learner.step()
+    indices = learner.batches[-1][1]
+    model_mean = learner.model.predict(learner.library.outcomes[indices])[0]
+    assert torch.equal(learner.rewards_for(indices), model_mean)
+    oracle = ActiveRewardLearner(task, None, config(acquisition="oracle"), seed=1)
+    oracle.step()
+    assert oracle.num_queries == 0 and oracle.model is None
+
+
+def test_lambda_rule_controls_how_many_questions():
+    task = ToyTask()
+    never = ActiveRewardLearner(task, NoisyRater(task), config(threshold=1e6, max_queries_per_iteration=5), seed=0)
+    always = ActiveRewardLearner(
+        task, NoisyRater(task), config(threshold=0.0, max_queries_per_iteration=5, top_k=20), seed=0
+    )
+    for _ in range(3):
+        never.step()
+        always.step()
+    assert never.num_queries == 2  # the initial ratings only
+    assert always.num_queries == 2 + 3 * 5
+    rated = always.library.rated
+    assert rated.sum() == always.num_queries  # no question asked twice
+    ids = [r.rollout_id for r in always.ratings]
+    assert len(ids) == len(set(ids))
+
+
+def test_all_rates_every_rollout():
+    task = ToyTask()
+    learner = ActiveRewardLearner(task, NoisyRater(task), config(acquisition="all"), seed=0)
+    learner.step()
+    learner.step()
+    assert learner.num_queries == 40 and bool(learner.library.rated.all())
+
+
+@pytest.mark.parametrize("acquisition", ["pi", "ei", "hedge", "epd", "random"])
+def test_each_acquisition_runs_and_never_asks_twice(acquisition):
+    task = ToyTask()
+    learner = ActiveRewardLearner(
+        task, NoisyRater(task), config(acquisition=acquisition, threshold=0.5, candidates="all"), seed=2
+    )
+    for _ in range(3):
+        learner.step()
+    ids = [r.rollout_id for r in learner.ratings]
+    assert len(ids) == len(set(ids)) and learner.num_queries >= 2
+    assert learner.evaluate() > -10
+
+
+def test_same_seed_same_summary(tmp_path):
+    task = ToyTask()
+    a = run_experiment(
+        task, NoisyRater(task), config(), seed=4, iterations=4, run_dir=tmp_path / "a", progress=False, plot_every=0
+    )
+    b = run_experiment(
+        task, NoisyRater(task), config(), seed=4, iterations=4, run_dir=tmp_path / "b", progress=False, plot_every=0
+    )
+    assert (tmp_path / "a" / "summary.json").read_text() == (tmp_path / "b" / "summary.json").read_text()
+    assert a == b
+
+
+class Stop(Exception):
+    pass
+
+
+def test_a_resumed_run_equals_an_uninterrupted_one(tmp_path):
+    task = ToyTask()
+    cfg = config(acquisition="hedge")
+    run_experiment(
+        task, NoisyRater(task), cfg, seed=5, iterations=6, run_dir=tmp_path / "straight", progress=False, plot_every=0
+    )
+
+    def stop_at_3(learner, stats):
+        if learner.iteration == 3:
+            raise Stop
+
+    with pytest.raises(Stop):
+        run_experiment(
+            task,
+            NoisyRater(task),
+            cfg,
+            seed=5,
+            iterations=6,
+            run_dir=tmp_path / "stopped",
+            progress=False,
+            plot_every=0,
+            on_iteration=stop_at_3,
+        )
+    assert not (tmp_path / "stopped" / "summary.json").exists()
+    with pytest.raises(ValueError, match="already holds a run; pass resume=true"):
+        run_experiment(task, NoisyRater(task), cfg, seed=5, iterations=6, run_dir=tmp_path / "stopped", progress=False)
+    # A fresh process: new task and rater objects, everything else from the checkpoint.
+    run_experiment(
+        task,
+        NoisyRater(task),
+        cfg,
+        seed=5,
+        iterations=6,
+        run_dir=tmp_path / "stopped",
+        resume=True,
+        progress=False,
+        plot_every=0,
+    )
+    straight = json.loads((tmp_path / "straight" / "summary.json").read_text())
+    resumed = json.loads((tmp_path / "stopped" / "summary.json").read_text())
+    assert straight == resumed
+    assert (tmp_path / "straight" / "history.json").read_text() == (tmp_path / "stopped" / "history.json").read_text()
+
+
+def test_resume_without_a_checkpoint_starts_afresh(tmp_path):
+    task = ToyTask()
+    s = run_experiment(
+        task,
+        NoisyRater(task),
+        config(),
+        seed=0,
+        iterations=2,
+        run_dir=tmp_path,
+        resume=True,
+        progress=False,
+        plot_every=0,
+        oracle=False,
+    )
+    assert s["iterations"] == 2 and s["oracle_true_return"] is None
+
+
+def test_ratings_to_close():
+    history = [
+        {"true_return": -10, "queries": 2},
+        {"true_return": -5, "queries": 4},
+        {"true_return": -1.2, "queries": 7},
+    ]
+    assert ratings_to_close(history, initial=-10.0, target=-1.0) == 7
+    assert ratings_to_close(history, initial=-10.0, target=-1.0, fraction=0.5) == 4
+    assert ratings_to_close(history[:2], initial=-10.0, target=-1.0) is None
+
+
+def test_bad_config():
+    with pytest.raises(ValueError, match="acquisition must be one of"):
+        ActiveConfig(acquisition="thompson")
+    with pytest.raises(ValueError, match="candidates must be one of"):
+        ActiveConfig(candidates="some")
+    with pytest.raises(ValueError, match="threshold must be >= 0"):
+        ActiveConfig(threshold=-1.0)
+    with pytest.raises(ValueError, match="initial_ratings must be >= 2"):
+        ActiveConfig(initial_ratings=1)
+    assert math.isfinite(ActiveConfig().threshold)

@@ -1,0 +1,150 @@
+"""Active reward learning with REPS (Daniel et al. 2014): the main training script.
+
+    python -m trainers.active_reward                          # the default configuration, seed 0
+    python -m trainers.active_reward acquisition=epd threshold=1.0 seed=3
+    python -m trainers.active_reward -m acquisition=pi,ei,ucb seed=0,1,2 hydra/launcher=joblib
+    python -m trainers.active_reward run_dir=runs/x resume=true  # continue a stopped run
+
+Everything of a run goes to ``run_dir``: TensorBoard events (``tensorboard --logdir RUN_DIR``),
+``summary.json``, ``history.json``, a checkpoint after every iteration, and the oracle run
+(REPS on the true reward, same seed) under ``RUN_DIR/oracle``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+from rewardgp.active import ActiveConfig
+from rewardgp.experiment import run_experiment
+from trainers._app import hydra_main
+
+
+@dataclass
+class ActiveRewardTrainerConfig:
+    """The trainer's configuration; every field is a ``key=value`` override."""
+
+    task: str = "via_point"
+    acquisition: str = "ucb"
+    threshold: float = 1.5
+    seed: int = 0
+    iterations: int = 40
+    run_dir: str = "runs/active_reward/${task}_${acquisition}_l${threshold}_s${seed}"
+    resume: bool = False
+    oracle: bool = True
+    # The rater.
+    rater: str = "expert"
+    rater_noise: float | None = None  # None: the task's default (5-10 % of the initial reward spread)
+    rater_rounding: bool = False
+    # Query selection.
+    candidates: str = "current"
+    top_k: int = 1
+    max_queries_per_iteration: int = 5
+    initial_ratings: int = 2
+    ucb_beta: float = 2.0
+    hedge_eta: float = 1.0
+    ard: bool = False
+    # REPS.
+    rollouts_per_iteration: int = 30
+    epsilon: float = 0.5
+    reuse: int = 1
+    covariance: str = "full"
+    shrinkage: float = 0.0
+    entropy_bound: float | None = None
+    # Evaluation and output.
+    eval_rollouts: int = 100
+    plot_every: int = 5
+    progress: bool = True
+    threads: int = 1
+
+
+def make_task(name: str) -> Any:
+    """The task by name."""
+    if name == "via_point":
+        from rewardgp.tasks.via_point import ViaPointTask
+
+        return ViaPointTask()
+    raise ValueError(f"task must be one of ('via_point',); got {name!r}")
+
+
+def make_rater(cfg: ActiveRewardTrainerConfig, task: Any) -> Any:
+    """The rater by name."""
+    if cfg.rater == "expert":
+        from rewardgp.raters.expert import ProgrammedExpert
+
+        return ProgrammedExpert(
+            task,
+            noise_std=cfg.rater_noise,
+            rounding=cfg.rater_rounding,
+            generator=torch.Generator().manual_seed(1_000_003 + cfg.seed),
+        )
+    raise ValueError(f"rater must be one of ('expert',); got {cfg.rater!r}")
+
+
+def active_config(cfg: ActiveRewardTrainerConfig) -> ActiveConfig:
+    """The library's loop configuration from the trainer's."""
+    return ActiveConfig(
+        acquisition=cfg.acquisition,
+        threshold=cfg.threshold,
+        candidates=cfg.candidates,
+        top_k=cfg.top_k,
+        rollouts_per_iteration=cfg.rollouts_per_iteration,
+        max_queries_per_iteration=cfg.max_queries_per_iteration,
+        initial_ratings=cfg.initial_ratings,
+        ucb_beta=cfg.ucb_beta,
+        hedge_eta=cfg.hedge_eta,
+        epsilon=cfg.epsilon,
+        reuse=cfg.reuse,
+        covariance=cfg.covariance,
+        shrinkage=cfg.shrinkage,
+        entropy_bound=cfg.entropy_bound,
+        ard=cfg.ard,
+        eval_rollouts=cfg.eval_rollouts,
+    )
+
+
+def run(cfg: ActiveRewardTrainerConfig) -> dict[str, Any]:
+    """Build the task, rater and loop from ``cfg``, run them, print a short table."""
+    torch.set_num_threads(cfg.threads)
+    task = make_task(cfg.task)
+    rater = make_rater(cfg, task)
+    summary = run_experiment(
+        task,
+        rater,
+        active_config(cfg),
+        seed=cfg.seed,
+        iterations=cfg.iterations,
+        run_dir=cfg.run_dir,
+        resume=cfg.resume,
+        oracle=cfg.oracle,
+        plot_every=cfg.plot_every,
+        progress=cfg.progress,
+        hparams={"task": cfg.task, "rater": cfg.rater},
+    )
+    print(format_summary(summary, cfg.run_dir))
+    return summary
+
+
+def format_summary(summary: dict[str, Any], run_dir: str) -> str:
+    """The short table printed at the end of a run."""
+
+    def f(value: float | None) -> str:
+        return "-" if value is None else f"{value:.4f}"
+
+    lines = [
+        "",
+        f"{'':24}{'true return':>12}",
+        f"{'initial policy':24}{f(summary['initial_true_return']):>12}",
+        f"{'final policy':24}{f(summary['true_return']):>12}",
+        f"{'oracle (true reward)':24}{f(summary['oracle_true_return']):>12}",
+        f"gap closed: {f(summary['gap_closed'])}   ratings asked: {summary['queries']}"
+        f"   ratings until 95 % of the gap: {summary['ratings_to_95']}",
+        f"TensorBoard: .venv/bin/tensorboard --logdir {run_dir}",
+    ]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    hydra_main("active_reward", ActiveRewardTrainerConfig, run)
