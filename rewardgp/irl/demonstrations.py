@@ -1,0 +1,123 @@
+"""Demonstrations on a tabular MDP: state-action trajectories, their statistics, sampling."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from rewardgp.irl.mdp import TabularMDP
+from rewardgp.irl.soft_vi import check_policy
+
+
+@dataclass(frozen=True)
+class Demonstration:
+    """``N`` demonstrated trajectories of ``T`` steps each.
+
+    Attributes:
+        states: ``N x T`` integer tensor, ``states[i, t] = s_it``.
+        actions: ``N x T`` integer tensor, the action taken in ``s_it``.
+    """
+
+    states: Tensor
+    actions: Tensor
+
+    def __post_init__(self) -> None:
+        for name in ("states", "actions"):
+            value = getattr(self, name)
+            if not isinstance(value, Tensor) or value.is_floating_point() or value.dtype == torch.bool:
+                raise ValueError(f"{name} must be an integer tensor; got {getattr(value, 'dtype', type(value))}")
+            if value.dim() != 2:
+                raise ValueError(f"{name} must have shape N x T; got {tuple(value.shape)}")
+            if (value < 0).any():
+                raise ValueError(f"{name} must be non-negative indices")
+        if self.states.shape != self.actions.shape:
+            raise ValueError(
+                f"states and actions must have the same shape N x T; got {tuple(self.states.shape)} and "
+                f"{tuple(self.actions.shape)}"
+            )
+        if self.states.numel() == 0:
+            raise ValueError("a Demonstration needs at least one step")
+        object.__setattr__(self, "states", self.states.long())
+        object.__setattr__(self, "actions", self.actions.long())
+
+    @property
+    def num_trajectories(self) -> int:
+        """``N``."""
+        return self.states.shape[0]
+
+    @property
+    def horizon(self) -> int:
+        """``T``."""
+        return self.states.shape[1]
+
+    def check(self, mdp: TabularMDP) -> None:
+        """Raise a ``ValueError`` if a state or action does not exist in ``mdp``."""
+        if int(self.states.max()) >= mdp.num_states:
+            raise ValueError(f"demonstrated states must be < {mdp.num_states}; got {int(self.states.max())}")
+        if int(self.actions.max()) >= mdp.num_actions:
+            raise ValueError(f"demonstrated actions must be < {mdp.num_actions}; got {int(self.actions.max())}")
+
+    def state_action_counts(self, mdp: TabularMDP) -> Tensor:
+        """``S x A`` counts ``mu_sa(s, a)`` of demonstrated pairs, in the MDP's dtype and device."""
+        self.check(mdp)
+        flat = (self.states * mdp.num_actions + self.actions).reshape(-1).to(mdp.device)
+        counts = torch.zeros(mdp.num_states * mdp.num_actions, dtype=mdp.dtype, device=mdp.device)
+        counts.index_add_(0, flat, torch.ones_like(flat, dtype=mdp.dtype))
+        return counts.view(mdp.num_states, mdp.num_actions)
+
+    def start_weights(self, mdp: TabularMDP) -> Tensor:
+        """``S`` weights ``mu_s - gamma sum_{i,t} P(. | s_it, a_it)``.
+
+        With these as the start of the discounted flow, ``D = (I - gamma P_pi^T)^-1 d_0``, the
+        gradient of the demonstrations' log-likelihood in a state reward is exactly
+        ``mu_s - D`` (the toolkit's ``gpirlgetstatistics`` / ``maxentrun`` "initD").
+        """
+        counts = self.state_action_counts(mdp)
+        return counts.sum(-1) - mdp.discount * mdp.pushforward(counts)
+
+
+def sample_demonstrations(
+    mdp: TabularMDP,
+    policy: Tensor,
+    *,
+    num_trajectories: int,
+    horizon: int,
+    generator: torch.Generator | None = None,
+    initial: Tensor | None = None,
+) -> Demonstration:
+    """Roll out a stationary policy from random starts (the toolkit's ``sampleexamples``).
+
+    Args:
+        mdp: The MDP.
+        policy: ``S x A`` action probabilities.
+        num_trajectories: ``N``.
+        horizon: ``T``, steps per trajectory.
+        generator: The source of randomness (sampling runs on the CPU).
+        initial: ``S`` start distribution; uniform over states by default, as the toolkit.
+
+    Returns:
+        A :class:`Demonstration` with ``N x T`` states and actions.
+    """
+    if num_trajectories < 1 or horizon < 1:
+        raise ValueError(f"num_trajectories and horizon must be >= 1; got {num_trajectories} and {horizon}")
+    policy = check_policy(mdp, policy)
+    if policy.dim() != 2:
+        raise ValueError(f"policy must be one S x A table; got shape {tuple(policy.shape)}")
+    policy = policy.detach().cpu().double()
+    successors = mdp.successors.cpu()
+    probabilities = mdp.probabilities.detach().cpu().double()
+    if initial is None:
+        start = torch.randint(0, mdp.num_states, (num_trajectories,), generator=generator)
+    else:
+        start = torch.multinomial(initial.detach().cpu().double(), num_trajectories, True, generator=generator)
+    states = torch.empty(num_trajectories, horizon, dtype=torch.long)
+    actions = torch.empty(num_trajectories, horizon, dtype=torch.long)
+    s = start
+    for t in range(horizon):
+        a = torch.multinomial(policy[s], 1, generator=generator).squeeze(-1)
+        states[:, t], actions[:, t] = s, a
+        k = torch.multinomial(probabilities[s, a], 1, generator=generator)
+        s = successors[s, a].gather(1, k).squeeze(-1)
+    return Demonstration(states=states, actions=actions)

@@ -1,0 +1,593 @@
+"""Soft and hard value iteration, policy evaluation and state visitation on a ``TabularMDP``.
+
+Soft value iteration (Ziebart 2010, eqs. 9.1-9.3; Levine et al. 2011, the "linear MDP"):
+
+    Q(s, a) = r(s, a) + gamma sum_s' P(s' | s, a) V(s'),   V(s) = log sum_a exp Q(s, a),
+    pi(a | s) = exp(Q(s, a) - V(s)).
+
+Everything is batched over leading dimensions of the reward (or policy) and differentiable.
+Rewards are ``... x S`` (a reward per state, as in MaxEnt IRL and GPIRL) or ``... x S x A``;
+the shape decides (``... x S x A`` wins when both fit, which can only happen when ``S == A``).
+
+Discounted infinite-horizon solves iterate to a tolerance and differentiate *implicitly*:
+the backward pass solves one linear system with the policy's transition matrix at the
+fixed point instead of backpropagating through hundreds of unrolled sweeps, which gives the
+same gradient at a fraction of the time and memory. Finite-horizon solves are unrolled
+(``horizon`` sweeps) and differentiated by autograd.
+
+Two accelerations keep the iterations short, neither changing the fixed point:
+
+- value iterations (soft, hard, policy evaluation) use MacQueen's bounds: with
+  ``delta = T V - V``, ``V* in [T V + c min(delta), T V + c max(delta)]``, ``c = gamma / (1 - gamma)``,
+  for any monotone ``T`` with ``T(V + k) = T V + gamma k``. Each iterate moves to the midpoint and
+  stops when the half-width is below the tolerance (a guaranteed sup-norm error). The error
+  then shrinks at the rate the policy mixes, not at ``gamma``.
+- flow iterations ``x = b + gamma P_pi^T x`` (visitation frequencies, the adjoint solves) start
+  from ``b / (1 - gamma)``, whose total is already the solution's, so the error has no
+  component along the stationary distribution, the slowest mode.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from rewardgp._checks import as_tensor, check_finite
+from rewardgp.irl.mdp import TabularMDP
+
+DEFAULT_TOLERANCE = 1e-8
+DEFAULT_MAX_ITERATIONS = 100_000
+
+
+@dataclass(frozen=True)
+class SoftSolution:
+    """The soft-optimal solution for a reward (discounted, infinite horizon).
+
+    Attributes:
+        values: ``... x S`` soft values ``V``.
+        q_values: ``... x S x A`` soft action values ``Q``.
+        log_policy: ``... x S x A`` ``log pi(a | s) = Q(s, a) - V(s)``, normalised.
+        iterations: Sweeps the forward iteration took.
+        converged: Whether the guaranteed error fell below the tolerance.
+    """
+
+    values: Tensor
+    q_values: Tensor
+    log_policy: Tensor
+    iterations: int
+    converged: bool
+
+    @property
+    def policy(self) -> Tensor:
+        """``... x S x A`` action probabilities ``pi(a | s)``."""
+        return self.log_policy.exp()
+
+
+@dataclass(frozen=True)
+class FiniteSoftSolution:
+    """The soft-optimal solution over a finite horizon ``T`` (time-varying policy).
+
+    Attributes:
+        values: ``... x T x S`` soft values ``V_t``, ``t = 0..T-1`` (``V_T = 0``).
+        q_values: ``... x T x S x A``.
+        log_policy: ``... x T x S x A``.
+    """
+
+    values: Tensor
+    q_values: Tensor
+    log_policy: Tensor
+
+    @property
+    def policy(self) -> Tensor:
+        """``... x T x S x A`` action probabilities ``pi_t(a | s)``."""
+        return self.log_policy.exp()
+
+
+@dataclass(frozen=True)
+class HardSolution:
+    """The optimal (greedy) solution for a reward from hard value iteration.
+
+    Attributes:
+        values: ``... x S`` optimal values ``V*``.
+        q_values: ``... x S x A``.
+        actions: ``... x S`` greedy actions (lowest index among ties).
+        policy: ``... x S x A`` the greedy policy as one-hot rows.
+        iterations: Sweeps taken.
+        converged: Whether the guaranteed error fell below the tolerance.
+    """
+
+    values: Tensor
+    q_values: Tensor
+    actions: Tensor
+    policy: Tensor
+    iterations: int
+    converged: bool
+
+
+def state_action_reward(mdp: TabularMDP, reward: Tensor) -> Tensor:
+    """``reward`` as ``... x S x A``: a state reward ``... x S`` is repeated over actions."""
+    reward = as_tensor("reward", reward)
+    if reward.dtype != mdp.dtype or reward.device != mdp.device:
+        raise ValueError(
+            f"reward must have the MDP's dtype and device ({mdp.dtype}, {mdp.device}); "
+            f"got {reward.dtype}, {reward.device}"
+        )
+    if reward.dim() >= 2 and tuple(reward.shape[-2:]) == (mdp.num_states, mdp.num_actions):
+        out = reward
+    elif reward.dim() >= 1 and reward.shape[-1] == mdp.num_states:
+        out = reward.unsqueeze(-1).expand(*reward.shape, mdp.num_actions)
+    else:
+        raise ValueError(
+            f"reward must have shape ... x S or ... x S x A with S = {mdp.num_states}, A = {mdp.num_actions}; "
+            f"got {tuple(reward.shape)}"
+        )
+    if not reward.requires_grad:
+        check_finite("reward", reward)
+    return out
+
+
+def soft_value_iteration(
+    mdp: TabularMDP,
+    reward: Tensor,
+    *,
+    tolerance: float = DEFAULT_TOLERANCE,
+    max_iterations: int = DEFAULT_MAX_ITERATIONS,
+    initial_values: Tensor | None = None,
+    implicit: bool = True,
+) -> SoftSolution:
+    """Soft value iteration to a tolerance, discounted infinite horizon.
+
+    Ziebart 2010, eqs. 9.1-9.3 with discount; Levine et al. 2011's ``linearvalueiteration``.
+
+    Args:
+        mdp: The MDP (``discount < 1``).
+        reward: ``... x S`` or ``... x S x A`` rewards.
+        tolerance: Guaranteed sup-norm error of ``V`` at the stop.
+        max_iterations: A bound on sweeps; reaching it warns and returns ``converged=False``.
+        initial_values: ``... x S`` values to start from (a warm start); zeros by default.
+        implicit: Differentiate by implicit differentiation at the fixed point (one linear
+            solve in backward). ``False`` backpropagates through every sweep (for checks).
+
+    Returns:
+        A :class:`SoftSolution`; gradients flow from all its tensors to ``reward``.
+    """
+    _check_discounted(mdp)
+    r = state_action_reward(mdp, reward)
+    v0 = _initial_values(mdp, r, initial_values)
+    if implicit:
+        stats: dict[str, object] = {}
+        values = _SoftFixedPoint.apply(r, v0, mdp, tolerance, max_iterations, stats)
+        iterations, converged = int(stats["iterations"]), bool(stats["converged"])
+    else:
+        values, iterations, converged = _iterate_values(
+            lambda v: torch.logsumexp(torch.add(r, mdp.expected(v), alpha=mdp.discount), -1),
+            v0,
+            mdp.discount,
+            tolerance,
+            max_iterations,
+            accelerate=False,
+        )
+    q = r + mdp.discount * mdp.expected(values)
+    log_policy = q - torch.logsumexp(q, -1, keepdim=True)
+    return SoftSolution(values=values, q_values=q, log_policy=log_policy, iterations=iterations, converged=converged)
+
+
+def soft_value_iteration_finite(mdp: TabularMDP, reward: Tensor, *, horizon: int) -> FiniteSoftSolution:
+    """Soft value iteration over ``horizon`` steps (``V_T = 0``), any discount in ``[0, 1]``.
+
+    The recurrence of imitation's ``mce_partition_fh``: ``Q_t = r + gamma P V_{t+1}``,
+    ``V_t = logsumexp_a Q_t``. Differentiated by autograd through the ``horizon`` sweeps.
+    """
+    _check_horizon(horizon)
+    r = state_action_reward(mdp, reward)
+    value = torch.zeros(r.shape[:-1], dtype=r.dtype, device=r.device)
+    qs, vs = [], []
+    for _ in range(horizon):
+        q = r + mdp.discount * mdp.expected(value)
+        value = torch.logsumexp(q, -1)
+        qs.append(q)
+        vs.append(value)
+    q_values = torch.stack(qs[::-1], dim=-3)
+    values = torch.stack(vs[::-1], dim=-2)
+    return FiniteSoftSolution(values=values, q_values=q_values, log_policy=q_values - values.unsqueeze(-1))
+
+
+def value_iteration(
+    mdp: TabularMDP,
+    reward: Tensor,
+    *,
+    tolerance: float = DEFAULT_TOLERANCE,
+    max_iterations: int = DEFAULT_MAX_ITERATIONS,
+) -> HardSolution:
+    """Hard (Bellman optimality) value iteration to a tolerance, discounted infinite horizon.
+
+    ``V(s) = max_a r(s, a) + gamma sum_s' P(s' | s, a) V(s')``; the toolkit's
+    ``stdvalueiteration``. Not differentiable (the greedy policy is piecewise constant).
+    """
+    _check_discounted(mdp)
+    with torch.no_grad():
+        r = state_action_reward(mdp, reward.detach())
+        v0 = torch.zeros(r.shape[:-1], dtype=r.dtype, device=r.device)
+        values, iterations, converged = _iterate_values(
+            lambda v: torch.add(r, mdp.expected(v), alpha=mdp.discount).amax(-1),
+            v0,
+            mdp.discount,
+            tolerance,
+            max_iterations,
+        )
+        q = r + mdp.discount * mdp.expected(values)
+        actions = q.argmax(-1)
+        policy = torch.nn.functional.one_hot(actions, mdp.num_actions).to(r.dtype)
+    return HardSolution(
+        values=values, q_values=q, actions=actions, policy=policy, iterations=iterations, converged=converged
+    )
+
+
+def policy_evaluation(
+    mdp: TabularMDP,
+    reward: Tensor,
+    policy: Tensor,
+    *,
+    tolerance: float = DEFAULT_TOLERANCE,
+    max_iterations: int = DEFAULT_MAX_ITERATIONS,
+) -> Tensor:
+    """The discounted value ``V^pi = (I - gamma P_pi)^-1 r_pi`` of a stationary policy.
+
+    Args:
+        mdp: The MDP (``discount < 1``).
+        reward: ``... x S`` or ``... x S x A`` rewards.
+        policy: ``... x S x A`` action probabilities (rows sum to one).
+        tolerance: Guaranteed sup-norm error.
+        max_iterations: A bound on sweeps.
+
+    Returns:
+        ``... x S`` values, differentiable in ``reward`` and ``policy`` (implicitly).
+    """
+    _check_discounted(mdp)
+    policy = check_policy(mdp, policy)
+    r = state_action_reward(mdp, reward)
+    r_pi = (policy * r).sum(-1)
+    batch = torch.broadcast_shapes(policy.shape[:-2], r_pi.shape[:-1])
+    policy = policy.expand(*batch, mdp.num_states, mdp.num_actions)
+    r_pi = r_pi.expand(*batch, mdp.num_states)
+    return _ValueSolve.apply(policy, r_pi, mdp, tolerance, max_iterations)
+
+
+def policy_evaluation_finite(mdp: TabularMDP, reward: Tensor, policy: Tensor, *, horizon: int) -> Tensor:
+    """Finite-horizon values ``V_t = r_pi_t + gamma P_pi_t V_{t+1}``, ``V_T = 0``.
+
+    Args:
+        policy: ``... x T x S x A`` (time-varying) or ``... x S x A`` (the same at every step).
+
+    Returns:
+        ``... x T x S`` values.
+    """
+    _check_horizon(horizon)
+    policy = _policy_per_step(mdp, policy, horizon)
+    r = state_action_reward(mdp, reward)
+    value = torch.zeros(r.shape[:-1], dtype=r.dtype, device=r.device)
+    out = []
+    for t in reversed(range(horizon)):
+        q = r + mdp.discount * mdp.expected(value)
+        value = (policy[..., t, :, :] * q).sum(-1)
+        out.append(value)
+    return torch.stack(out[::-1], dim=-2)
+
+
+def state_visitation(
+    mdp: TabularMDP,
+    policy: Tensor,
+    *,
+    initial: Tensor | None = None,
+    tolerance: float = DEFAULT_TOLERANCE,
+    max_iterations: int = DEFAULT_MAX_ITERATIONS,
+) -> Tensor:
+    """Expected discounted state visitation ``D = (I - gamma P_pi^T)^-1 d_0``.
+
+    ``D(s) = sum_t gamma^t P(s_t = s)``; it sums to ``sum(d_0) / (1 - gamma)``. The toolkit's
+    ``linearmdpfrequency``.
+
+    Args:
+        mdp: The MDP (``discount < 1``).
+        policy: ``... x S x A`` action probabilities.
+        initial: ``... x S`` start weights ``d_0``; the MDP's initial distribution by default.
+            Any signed weights are allowed (MaxEnt IRL passes ``mu_s - gamma P^T mu_sa``).
+        tolerance: Bound on the 1-norm error relative to ``||d_0||_1 / (1 - gamma)``.
+        max_iterations: A bound on sweeps.
+
+    Returns:
+        ``... x S`` visitation, differentiable in ``policy`` and ``initial`` (implicitly).
+    """
+    _check_discounted(mdp)
+    policy = check_policy(mdp, policy)
+    b = mdp.initial if initial is None else _check_start(mdp, initial)
+    batch = torch.broadcast_shapes(policy.shape[:-2], b.shape[:-1])
+    policy = policy.expand(*batch, mdp.num_states, mdp.num_actions)
+    b = b.expand(*batch, mdp.num_states)
+    return _FlowSolve.apply(policy, b, mdp, tolerance, max_iterations)
+
+
+def state_visitation_finite(mdp: TabularMDP, policy: Tensor, *, horizon: int, initial: Tensor | None = None) -> Tensor:
+    """State distributions ``D_t(s) = P(s_t = s)`` for ``t = 0..T-1`` under a policy.
+
+    ``D_0 = d_0``, ``D_{t+1}(s') = sum_{s,a} D_t(s) pi_t(a | s) P(s' | s, a)``; each row sums to
+    ``sum(d_0)``, so the whole sums to ``T`` for a distribution ``d_0``. Discounted visitation
+    is ``sum_t gamma^t D_t``. Unrolled, differentiated by autograd.
+
+    Args:
+        policy: ``... x T x S x A`` or ``... x S x A`` (stationary).
+        horizon: ``T``.
+        initial: ``... x S`` start weights; the MDP's initial distribution by default.
+
+    Returns:
+        ``... x T x S``.
+    """
+    _check_horizon(horizon)
+    policy = _policy_per_step(mdp, policy, horizon)
+    d = mdp.initial if initial is None else _check_start(mdp, initial)
+    d = d.expand(*torch.broadcast_shapes(policy.shape[:-3], d.shape[:-1]), mdp.num_states)
+    out = [d]
+    for t in range(horizon - 1):
+        d = mdp.pushforward(d.unsqueeze(-1) * policy[..., t, :, :])
+        out.append(d)
+    return torch.stack(out, dim=-2)
+
+
+def check_policy(mdp: TabularMDP, policy: Tensor) -> Tensor:
+    """Validate ``... x S x A`` action probabilities (non-negative rows summing to one)."""
+    policy = as_tensor("policy", policy)
+    if policy.dim() < 2 or tuple(policy.shape[-2:]) != (mdp.num_states, mdp.num_actions):
+        raise ValueError(
+            f"policy must have shape ... x S x A = ... x {mdp.num_states} x {mdp.num_actions}; "
+            f"got {tuple(policy.shape)}"
+        )
+    if policy.dtype != mdp.dtype or policy.device != mdp.device:
+        raise ValueError(
+            f"policy must have the MDP's dtype and device ({mdp.dtype}, {mdp.device}); "
+            f"got {policy.dtype}, {policy.device}"
+        )
+    with torch.no_grad():
+        check_finite("policy", policy)
+        if (policy < 0).any():
+            raise ValueError("policy must be non-negative")
+        rows = policy.sum(-1)
+        bad = (rows - 1).abs() > 1e-6
+        if bad.any():
+            index = tuple(int(i) for i in bad.nonzero()[0])
+            raise ValueError(f"policy rows must sum to 1; the row at {index} sums to {rows[index].item()}")
+    return policy
+
+
+# --- iterations -----------------------------------------------------------------------------
+
+
+def _iterate_values(sweep, v: Tensor, discount: float, tolerance: float, max_iterations: int, *, accelerate=True):
+    """Iterate a monotone ``gamma``-contraction with MacQueen's midpoint step (see module doc).
+
+    ``accelerate=False`` iterates plainly (each step a pure sweep, as unrolled autograd
+    wants) and stops on the contraction bound ``gamma / (1 - gamma) max |delta|``.
+    """
+    c = discount / (1.0 - discount)
+    iterations = 0
+    converged = False
+    while iterations < max_iterations:
+        w = sweep(v)
+        delta = w - v
+        iterations += 1
+        if accelerate:
+            lo, hi = torch.aminmax(delta, dim=-1, keepdim=True)
+            half_width = c * 0.5 * float((hi - lo).max())
+            v = torch.add(w, lo + hi, alpha=c * 0.5)
+        else:
+            v = w
+            half_width = c * float(delta.abs().max())
+        if not math.isfinite(half_width):
+            break
+        if half_width <= tolerance:
+            converged = True
+            break
+    if not converged:
+        warnings.warn(
+            f"value iteration did not reach tolerance {tolerance:g} in {iterations} sweeps",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+    return v, iterations, converged
+
+
+def _policy_expected(mdp: TabularMDP, policy: Tensor, x: Tensor) -> Tensor:
+    """``P_pi x``: ``sum_a pi(a | s) E[x(s') | s, a]``."""
+    return (policy * mdp.expected(x)).sum(-1)
+
+
+def _solve_values(
+    mdp: TabularMDP, policy: Tensor, b: Tensor, tolerance: float, max_iterations: int, *, relative: bool
+) -> Tensor:
+    """``x = (I - gamma P_pi)^-1 b`` by MacQueen-accelerated iteration; the sup-norm tolerance is
+    absolute, or relative to ``||b||_inf / (1 - gamma)`` (for adjoints, whose scale is arbitrary)."""
+    scale = max(float(b.abs().max()) / (1.0 - mdp.discount), 1e-300) if relative else 1.0
+    x, _, _ = _iterate_values(
+        lambda v: b + mdp.discount * _policy_expected(mdp, policy, v),
+        torch.zeros_like(b),
+        mdp.discount,
+        tolerance * scale,
+        max_iterations,
+    )
+    return x
+
+
+def _solve_flow(mdp: TabularMDP, policy: Tensor, b: Tensor, tolerance: float, max_iterations: int) -> Tensor:
+    """``x = (I - gamma P_pi^T)^-1 b`` by iterating ``x = b + gamma P_pi^T x`` from ``b / (1 - gamma)``.
+
+    Stops when the guaranteed bound ``||x* - x||_1 <= gamma / (1 - gamma) ||x_new - x_old||_1`` is
+    below ``tolerance * ||b||_1 / (1 - gamma)`` for every batch entry.
+    """
+    gamma = mdp.discount
+    x = b / (1.0 - gamma)
+    scale = (b.abs().sum(-1) / (1.0 - gamma)).clamp_min(1e-300)
+    c = gamma / (1.0 - gamma)
+    iterations = 0
+    while iterations < max_iterations:
+        iterations += 1
+        y = b + gamma * mdp.pushforward(policy * x.unsqueeze(-1))
+        bound = c * (y - x).abs().sum(-1)
+        x = y
+        if bool((bound <= tolerance * scale).all()):
+            return x
+        if not bool(torch.isfinite(bound).all()):
+            break
+    warnings.warn(
+        f"visitation solve did not reach tolerance {tolerance:g} in {iterations} sweeps", RuntimeWarning, stacklevel=3
+    )
+    return x
+
+
+class _SoftFixedPoint(torch.autograd.Function):
+    """``V*(r)``, the soft Bellman fixed point, with the implicit-function gradient.
+
+    At the fixed point ``dV = pi (dr + gamma P dV)``, so ``dV = (I - gamma P_pi)^-1 (pi . dr)``
+    and the vector-Jacobian product is ``grad_r(s, a) = pi(a | s) lambda(s)`` with
+    ``lambda = (I - gamma P_pi^T)^-1 grad_V``: one flow solve.
+    """
+
+    @staticmethod
+    def forward(ctx, r, v0, mdp, tolerance, max_iterations, stats):  # type: ignore[override]
+        with torch.no_grad():
+            values, iterations, converged = _iterate_values(
+                lambda v: torch.logsumexp(torch.add(r, mdp.expected(v), alpha=mdp.discount), -1),
+                v0,
+                mdp.discount,
+                tolerance,
+                max_iterations,
+            )
+        stats["iterations"], stats["converged"] = iterations, converged
+        ctx.save_for_backward(r, values)
+        ctx.mdp, ctx.tolerance, ctx.max_iterations = mdp, tolerance, max_iterations
+        return values
+
+    @staticmethod
+    def backward(ctx, grad_values):  # type: ignore[override]
+        r, values = ctx.saved_tensors
+        mdp = ctx.mdp
+        with torch.no_grad():
+            q = r + mdp.discount * mdp.expected(values)
+            policy = torch.softmax(q, -1)
+            adjoint = _solve_flow(mdp, policy, grad_values, ctx.tolerance, ctx.max_iterations)
+            grad_r = policy * adjoint.unsqueeze(-1)
+        return grad_r, None, None, None, None, None
+
+
+class _ValueSolve(torch.autograd.Function):
+    """``x = (I - gamma P_pi)^-1 b`` with implicit gradients in ``pi`` and ``b``."""
+
+    @staticmethod
+    def forward(ctx, policy, b, mdp, tolerance, max_iterations):  # type: ignore[override]
+        with torch.no_grad():
+            x = _solve_values(mdp, policy, b, tolerance, max_iterations, relative=False)
+        ctx.save_for_backward(policy, x)
+        ctx.mdp, ctx.tolerance, ctx.max_iterations = mdp, tolerance, max_iterations
+        return x
+
+    @staticmethod
+    def backward(ctx, grad):  # type: ignore[override]
+        policy, x = ctx.saved_tensors
+        mdp = ctx.mdp
+        with torch.no_grad():
+            mu = _solve_flow(mdp, policy, grad, ctx.tolerance, ctx.max_iterations)
+            grad_policy = mdp.discount * mu.unsqueeze(-1) * mdp.expected(x)
+        return grad_policy, mu, None, None, None
+
+
+class _FlowSolve(torch.autograd.Function):
+    """``x = (I - gamma P_pi^T)^-1 b`` with implicit gradients in ``pi`` and ``b``."""
+
+    @staticmethod
+    def forward(ctx, policy, b, mdp, tolerance, max_iterations):  # type: ignore[override]
+        with torch.no_grad():
+            x = _solve_flow(mdp, policy, b, tolerance, max_iterations)
+        ctx.save_for_backward(policy, x)
+        ctx.mdp, ctx.tolerance, ctx.max_iterations = mdp, tolerance, max_iterations
+        return x
+
+    @staticmethod
+    def backward(ctx, grad):  # type: ignore[override]
+        policy, x = ctx.saved_tensors
+        mdp = ctx.mdp
+        with torch.no_grad():
+            lam = _solve_values(mdp, policy, grad, ctx.tolerance, ctx.max_iterations, relative=True)
+            grad_policy = mdp.discount * x.unsqueeze(-1) * mdp.expected(lam)
+        return grad_policy, lam, None, None, None
+
+
+# --- checks ---------------------------------------------------------------------------------
+
+
+def _check_discounted(mdp: TabularMDP) -> None:
+    if not mdp.discount < 1.0:
+        raise ValueError(
+            f"an infinite-horizon solve needs discount < 1; got {mdp.discount} (use the *_finite functions)"
+        )
+
+
+def _check_horizon(horizon: int) -> None:
+    if not isinstance(horizon, int) or horizon < 1:
+        raise ValueError(f"horizon must be a positive integer; got {horizon!r}")
+
+
+def _check_start(mdp: TabularMDP, initial: Tensor) -> Tensor:
+    initial = as_tensor("initial", initial)
+    if initial.dim() < 1 or initial.shape[-1] != mdp.num_states:
+        raise ValueError(f"initial must have shape ... x S with S = {mdp.num_states}; got {tuple(initial.shape)}")
+    if initial.dtype != mdp.dtype or initial.device != mdp.device:
+        raise ValueError(
+            f"initial must have the MDP's dtype and device ({mdp.dtype}, {mdp.device}); "
+            f"got {initial.dtype}, {initial.device}"
+        )
+    return initial
+
+
+def _initial_values(mdp: TabularMDP, r: Tensor, initial_values: Tensor | None) -> Tensor:
+    shape = r.shape[:-1]
+    if initial_values is None:
+        return torch.zeros(shape, dtype=r.dtype, device=r.device)
+    v0 = as_tensor("initial_values", initial_values).detach()
+    if v0.shape[-1:] != shape[-1:] or v0.dtype != r.dtype:
+        raise ValueError(f"initial_values must have shape {tuple(shape)} and dtype {r.dtype}; got {tuple(v0.shape)}")
+    return v0.expand(shape).clone()
+
+
+def _policy_per_step(mdp: TabularMDP, policy: Tensor, horizon: int) -> Tensor:
+    policy = as_tensor("policy", policy)
+    if (
+        policy.dim() >= 3
+        and policy.shape[-3] == horizon
+        and tuple(policy.shape[-2:])
+        == (
+            mdp.num_states,
+            mdp.num_actions,
+        )
+    ):
+        check_policy(mdp, policy)
+        return policy
+    policy = check_policy(mdp, policy)
+    return policy.unsqueeze(-3).expand(*policy.shape[:-2], horizon, mdp.num_states, mdp.num_actions)
+
+
+__all__ = [
+    "FiniteSoftSolution",
+    "HardSolution",
+    "SoftSolution",
+    "check_policy",
+    "policy_evaluation",
+    "policy_evaluation_finite",
+    "soft_value_iteration",
+    "soft_value_iteration_finite",
+    "state_action_reward",
+    "state_visitation",
+    "state_visitation_finite",
+    "value_iteration",
+]
