@@ -21,7 +21,7 @@ from rewardgp.tasks.base import EpisodicTask, Rollouts
 DEFAULT_NOISE_FRACTION = 0.075
 
 
-def initial_reward_spread(task: EpisodicTask, *, rollouts: int = 1000, seed: int = 0) -> tuple[float, float]:
+def initial_reward_spread(task: EpisodicTask, *, rollouts: int = 5000, seed: int = 0) -> tuple[float, float]:
     """Mean and standard deviation of the true reward under the task's initial policy.
 
     Draws ``rollouts`` contexts and parameters ``omega ~ N(W0 phi(s), Sigma0)`` from a
@@ -49,8 +49,8 @@ class ProgrammedExpert(Rater):
     The rating of a rollout with true reward ``R`` is ``y = R + eps``, ``eps ~ N(0, noise_std^2)``
     drawn from ``generator``. With ``scale = (a, b)`` and ``reward_range = (r_lo, r_hi)``, ``y``
     is mapped affinely so that ``r_lo -> a`` and ``r_hi -> b``, then clipped to ``[a, b]``;
-    with ``rounding`` it is rounded to the nearest integer (``a`` and ``b`` must then be
-    integers). The noise is in reward units, before the mapping.
+    with ``rounding`` it is rounded to the nearest integer, halves to even (``a`` and
+    ``b`` must then be integers). The noise is in reward units, before the mapping.
 
     Args:
         task: The task whose hidden :meth:`~rewardgp.tasks.base.EpisodicTask.true_reward` is rated.

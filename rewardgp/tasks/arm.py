@@ -240,11 +240,12 @@ class PlanarArm:
         return self.joint_positions(q)[..., -1, :]
 
     def _check_q(self, q: Tensor) -> Tensor:
-        q = as_tensor("q", q)
+        if not isinstance(q, Tensor):
+            q = as_tensor("q", q, dtype=self.link_lengths.dtype, device=self.link_lengths.device)
+        elif not q.is_floating_point():
+            q = q.to(self.link_lengths.dtype)
         if q.dim() < 1 or q.shape[-1] != self.links:
             raise ValueError(f"q must have shape ... x {self.links}; got {tuple(q.shape)}")
-        if not q.is_floating_point():
-            q = q.to(self.link_lengths.dtype)
         return q
 
     # ----------------------------------------------------------------- rendering
@@ -257,6 +258,8 @@ class PlanarArm:
         width: int = 320,
         height: int = 240,
         every: int = 1,
+        centre: Sequence[float] | None = None,
+        extent: float | None = None,
     ) -> np.ndarray:
         """Render a joint-space path with MuJoCo offscreen, seen from above.
 
@@ -269,6 +272,8 @@ class PlanarArm:
             width: Frame width (pixels).
             height: Frame height (pixels).
             every: Render every ``every``-th posture of the path.
+            centre: The planar point the camera looks at; the base by default.
+            extent: The height of the view (m); the workspace's diameter plus 10 % by default.
 
         Returns:
             ``frames x height x width x 3`` uint8 RGB frames, ``frames = ceil(T / every)``.
@@ -293,7 +298,14 @@ class PlanarArm:
                 raise ValueError(f"markers must have shape k x 2; got {tuple(markers.shape)}")
             check_finite("markers", markers)
             k = markers.shape[0]
+        if extent is not None and not extent > 0:
+            raise ValueError(f"extent must be positive; got {extent}")
         model = self.mujoco_model(markers=k, width=max(width, 640), height=max(height, 480))
+        camera = model.camera("top").id
+        if centre is not None:
+            model.cam_pos[camera, :2] = [float(c) for c in centre]
+        if extent is not None:
+            model.cam_fovy[camera] = float(extent)
         for i in range(k):
             model.site_pos[model.site(f"marker_{i}").id, :2] = markers[i].detach().cpu().double().numpy()
         data = mujoco.MjData(model)

@@ -34,7 +34,7 @@ class Rollouts:
     paths: Tensor | None = None
 
     def __post_init__(self) -> None:
-        n = self.contexts.shape[0] if self.contexts.dim() > 0 else None
+        n = self.contexts.shape[0] if isinstance(self.contexts, Tensor) and self.contexts.dim() > 0 else None
         for name in ("contexts", "parameters", "outcomes"):
             value = getattr(self, name)
             if not isinstance(value, Tensor) or value.dim() != 2:

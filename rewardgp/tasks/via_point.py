@@ -20,7 +20,7 @@ from rewardgp._checks import as_tensor, check_finite, check_same_length
 from rewardgp.optim import OptimizeResult, minimize
 from rewardgp.tasks.arm import PlanarArm
 from rewardgp.tasks.base import EpisodicTask, Rollouts
-from rewardgp.tasks.dmp import DMP
+from rewardgp.tasks.dmp import DMP, DMPTrajectory
 
 # The arm starts stretched to the right (end effector at about (4.36, 1.35)), must pass a via
 # point above the base and end on the left at the goal. The initial policy's neutral posture
@@ -71,8 +71,8 @@ class ViaPointTask(EpisodicTask):
     context_dim = 2
     outcome_dim = 5
     #: A plausible range of true rewards, for raters that map them onto a scale
-    #: (:class:`~rewardgp.raters.expert.ProgrammedExpert`): the initial policy's rollouts mostly
-    #: fall within about -20 .. -3 (mean about -10), the policy class's best mean is about -0.4.
+    #: (:class:`~rewardgp.raters.expert.ProgrammedExpert`): 90 % of the initial policy's rollouts
+    #: fall within about -17 .. -5 (mean about -10); the policy class's best mean is about -0.41.
     reward_range = (-20.0, 0.0)
 
     def __init__(
@@ -174,7 +174,7 @@ class ViaPointTask(EpisodicTask):
 
     # ------------------------------------------------------------------ execution
 
-    def joint_paths(self, parameters: Tensor):
+    def joint_paths(self, parameters: Tensor) -> DMPTrajectory:
         """The DMP rollout of ``n x p`` parameters: a :class:`~rewardgp.tasks.dmp.DMPTrajectory` (``n x T x J``)."""
         parameters = as_tensor("parameters", parameters, ndim=2)
         if parameters.shape[1] != self.parameter_dim:
@@ -186,7 +186,11 @@ class ViaPointTask(EpisodicTask):
         """Execute ``n x p`` parameters for ``n x 2`` via points.
 
         The end effector's positions at the via time and at the end are computed by
-        pytorch-kinematics from the arm's URDF (:meth:`PlanarArm.end_effector`).
+        pytorch-kinematics from the arm's URDF (:meth:`PlanarArm.end_effector`). Only these two
+        postures per rollout go through it, which keeps it cheap (1000 rollouts in about 10 ms
+        forward, 20 ms with the backward pass, on one thread); there is no second,
+        closed-form kinematics path in the library (the tests and
+        ``benchmarks/via_point_task.py`` check pytorch-kinematics against one).
 
         Returns:
             :class:`Rollouts` with ``paths`` the ``n x T x J`` joint angles (``T = steps + 1``),
@@ -300,7 +304,8 @@ class ViaPointTask(EpisodicTask):
         Args:
             rollouts: Rollouts of this task (with ``paths``).
             index: Which rollout.
-            **kwargs: Passed to :meth:`PlanarArm.render` (``width``, ``height``, ``every``).
+            **kwargs: Passed to :meth:`PlanarArm.render` (``width``, ``height``, ``every``,
+                ``centre``, ``extent``); the view is that of :meth:`plot` by default.
 
         Returns:
             ``frames x H x W x 3`` uint8 array.
@@ -309,6 +314,9 @@ class ViaPointTask(EpisodicTask):
             raise ValueError("rollouts must carry paths (joint angles) to be rendered; got paths=None")
         one = rollouts[index]
         markers = torch.stack([one.contexts[0].detach().cpu(), self.goal.cpu().to(one.contexts.dtype)])
+        reach = self.arm.reach
+        kwargs.setdefault("centre", (0.0, 0.3 * reach))
+        kwargs.setdefault("extent", 1.5 * reach)
         return self.arm.render(one.paths[0], markers=markers, **kwargs)
 
 

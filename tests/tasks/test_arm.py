@@ -109,6 +109,9 @@ def test_render_frames_shape_and_content():
     # markers change the picture too
     plain = arm.render(q_path[:1], width=64, height=48)
     assert np.abs(plain[0].astype(int) - frames[0].astype(int)).sum() > 100
+    # the camera can look elsewhere and zoom
+    moved = arm.render(q_path[:1], width=64, height=48, centre=(2.0, 1.0), extent=4.0)
+    assert np.abs(plain[0].astype(int) - moved[0].astype(int)).sum() > 1000
 
 
 def test_render_full_size_default():
@@ -140,6 +143,8 @@ def test_bad_inputs():
         arm.end_effector(torch.zeros(4, 2))
     with pytest.raises(ValueError, match="markers"):
         arm.render(torch.zeros(3), markers=torch.zeros(2, 3))
+    with pytest.raises(ValueError, match="extent"):
+        arm.render(torch.zeros(3), extent=0.0)
     with pytest.raises(ValueError, match="every"):
         arm.render(torch.zeros(3), every=0)
     with pytest.raises(ValueError, match="q_path must be finite"):
