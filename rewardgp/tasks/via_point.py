@@ -49,7 +49,14 @@ class ViaPointTask(EpisodicTask):
     ``x_ee(T) - x_goal`` (2), and the effort, ``dt * sum_t sum_j qdd_j(t)^2`` over the
     ``T - 1`` Euler steps (rad^2 / s^3; the DMP's own accelerations).
 
-    True reward: ``R(o) = -(c_via * |o_via|^2 + c_goal * |o_goal|^2 + c_effort * effort)``.
+    True reward: ``R(o) = -(c_via * |o_via|^2 + c_goal * |o_goal|^2 + c_effort * effort)``
+    with ``(c_via, c_goal, c_effort) = (1 / m^2, 1 / m^2, 0.005 s^3 / rad^2)`` by default.
+    They are chosen so that the three terms matter comparably: from the initial policy
+    (sampled) to the policy class's direct optimum the mean terms fall from 6.65 / 1.50 / 2.02
+    to 0.04 / 0.03 / 0.34 (via / goal / effort), and around the optimum, with a quarter of the
+    initial exploration, their spreads over rollouts are alike (std 0.06 / 0.05 / 0.05). The
+    optimum's effort term is mostly the unavoidable cost of moving from start to goal in 1 s
+    (``benchmarks/via_point_task.py`` measures all of these).
 
     Context features: ``phi(s) = (1, (s - centre) / half_size)`` over the via-point box.
 
