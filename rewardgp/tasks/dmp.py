@@ -2,7 +2,7 @@
 
 The transformation, canonical and forcing systems are those of Ijspeert, Nakanishi, Hoffmann,
 Pastor and Schaal, "Dynamical movement primitives: learning attractor models for motor
-behaviors", Neural Computation 25(2), 2013 (Sec. 2.1)::
+behaviors", Neural Computation 25(2), 2013 (the discrete system of their Sec. 2)::
 
     tau * dz/dt = alpha_z * (beta_z * (g_f - y) - z) + f(x)
     tau * dy/dt = z
@@ -16,10 +16,10 @@ with two departures, both documented where they matter:
   equals its start and makes the weights' meaning depend on the goal. Instead each weight is
   scaled by the spring constant ``alpha_z * beta_z`` and by ``1 / c_i``, so that ``w_i`` is,
   around the time of basis ``i``'s centre, the shift (in the joint's own unit, rad) of the
-  spring's equilibrium. This is a reparametrisation of Ijspeert's weights, not a new model:
-  the set of movements is the same.
+  spring's equilibrium. For ``g != y0`` this only rescales Ijspeert's weights (the same
+  movements); for ``g = y0`` it keeps the forcing term that his form loses.
 * Optionally the goal is low-pass filtered, ``tau * dg_f/dt = alpha_g * (g - g_f)`` with
-  ``g_f(0) = y0``, the first-order goal filter Ijspeert et al. propose for goal changes. It
+  ``g_f(0) = y0``, a first-order goal filter as the DMP literature uses for goal changes. It
   removes the jump of the acceleration at the start (``alpha_z * beta_z * (g - y0) / tau^2``
   without it). ``alpha_g=None`` turns it off (``g_f = g``).
 
