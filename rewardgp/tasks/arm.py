@@ -206,11 +206,15 @@ class PlanarArm:
             self._chains[key] = pk.build_chain_from_urdf(self.urdf()).to(dtype=dtype, device=device)
         return self._chains[key]
 
-    def joint_positions(self, q: Tensor) -> Tensor:
+    def joint_positions(self, q: Tensor, *, higher_order: bool = False) -> Tensor:
         """Planar positions of the base, the joints and the end effector, by pytorch-kinematics.
 
         Args:
             q: ``... x links`` joint angles (rad).
+            higher_order: Differentiate by plain autograd through pytorch-kinematics' forward
+                pass, so that second derivatives (``create_graph=True``, Hessians) work; by
+                default its analytical first-order backward is used, which is faster but
+                cannot be differentiated again.
 
         Returns:
             ``... x (links + 1) x 2``: row 0 is the base (joint 1), row ``i`` the far end of
@@ -223,21 +227,22 @@ class PlanarArm:
         flat = q.reshape(-1, self.links)
         if flat.shape[0] == 0:
             return q.new_zeros(*batch, self.links + 1, 2)
-        transforms = chain.forward_kinematics_tensor(flat)  # frames x B x 4 x 4
+        transforms = chain.forward_kinematics_tensor(flat, analytical_grad=not higher_order)  # frames x B x 4 x 4
         index = torch.as_tensor(chain.get_frame_indices(*self._frame_names), device=q.device)
         xy = transforms[index, :, :2, 3]  # (links + 1) x B x 2
         return xy.transpose(0, 1).reshape(*batch, self.links + 1, 2)
 
-    def end_effector(self, q: Tensor) -> Tensor:
+    def end_effector(self, q: Tensor, *, higher_order: bool = False) -> Tensor:
         """The end effector's planar position, by pytorch-kinematics.
 
         Args:
             q: ``... x links`` joint angles (rad).
+            higher_order: As in :meth:`joint_positions`.
 
         Returns:
             ``... x 2`` positions (m), differentiable in ``q`` by plain autograd.
         """
-        return self.joint_positions(q)[..., -1, :]
+        return self.joint_positions(q, higher_order=higher_order)[..., -1, :]
 
     def _check_q(self, q: Tensor) -> Tensor:
         if not isinstance(q, Tensor):

@@ -61,6 +61,21 @@ def test_end_effector_gradient(generator):
     torch.testing.assert_close(jac[1], cy, atol=1e-6, rtol=0)
 
 
+def test_second_derivatives_with_higher_order(generator):
+    arm = PlanarArm(3, link_lengths=[2.0, 1.5, 1.5])
+    q = torch.randn(3, generator=generator, dtype=torch.float64)
+    hessian = torch.autograd.functional.hessian(lambda x: arm.end_effector(x, higher_order=True)[0], q)
+    # x = sum_i l_i cos(a_i), a_i = q_1 + ... + q_i: d2x / dq_j dq_k = -sum_{i >= max(j, k)} l_i cos(a_i)
+    tail = (arm.link_lengths * torch.cos(torch.cumsum(q, 0))).flip(0).cumsum(0).flip(0)
+    index = torch.maximum(torch.arange(3)[:, None], torch.arange(3)[None, :])
+    torch.testing.assert_close(hessian, -tail[index], atol=1e-6, rtol=0)
+    # both backward paths give the same first derivatives
+    x = q.clone().requires_grad_(True)
+    (g_fast,) = torch.autograd.grad(arm.end_effector(x).sum(), x)
+    (g_plain,) = torch.autograd.grad(arm.end_effector(x, higher_order=True).sum(), x)
+    torch.testing.assert_close(g_fast, g_plain)
+
+
 def test_dtype_follows_input():
     arm = PlanarArm(3)
     q = torch.tensor([[0.1, 0.2, 0.3]], dtype=torch.float32)
