@@ -374,22 +374,31 @@ def _iterate_values(sweep, v: Tensor, discount: float, tolerance: float, max_ite
     c = discount / (1.0 - discount)
     iterations = 0
     converged = False
+    previous: float | None = None
+    gap = 1
     while iterations < max_iterations:
+        # Checks cost as much as a sweep at small sizes: between checks run the sweeps the
+        # observed rate says are still needed (the bound is checked, never assumed).
+        for _ in range(min(gap, max_iterations - iterations) - 1):
+            v = sweep(v)
+            iterations += 1
         w = sweep(v)
         delta = w - v
         iterations += 1
         if accelerate:
             lo, hi = torch.aminmax(delta, dim=-1, keepdim=True)
-            half_width = c * 0.5 * float((hi - lo).max())
+            half_width = c * 0.5 * float((hi - lo).max().detach())
             v = torch.add(w, lo + hi, alpha=c * 0.5)
         else:
             v = w
-            half_width = c * float(delta.abs().max())
+            half_width = c * float(delta.abs().max().detach())
         if not math.isfinite(half_width):
             break
         if half_width <= tolerance:
             converged = True
             break
+        gap = _next_gap(previous, half_width, gap, tolerance)
+        previous = half_width
     if not converged:
         warnings.warn(
             f"value iteration did not reach tolerance {tolerance:g} in {iterations} sweeps",
@@ -397,6 +406,15 @@ def _iterate_values(sweep, v: Tensor, discount: float, tolerance: float, max_ite
             stacklevel=3,
         )
     return v, iterations, converged
+
+
+def _next_gap(previous: float | None, current: float, gap: int, tolerance: float) -> int:
+    """Sweeps until the next convergence check, from the rate seen over the last ``gap``."""
+    if previous is None or not 0.0 < current < previous:
+        return 1
+    rate = (current / previous) ** (1.0 / gap)
+    needed = math.log(tolerance / current) / math.log(rate) if rate < 1.0 else 1.0
+    return int(min(max(needed * 0.9, 1.0), 32.0))
 
 
 def _policy_expected(mdp: TabularMDP, policy: Tensor, x: Tensor) -> Tensor:
@@ -431,15 +449,23 @@ def _solve_flow(mdp: TabularMDP, policy: Tensor, b: Tensor, tolerance: float, ma
     scale = (b.abs().sum(-1) / (1.0 - gamma)).clamp_min(1e-300)
     c = gamma / (1.0 - gamma)
     iterations = 0
+    previous: float | None = None
+    gap = 1
     while iterations < max_iterations:
-        iterations += 1
+        for _ in range(min(gap, max_iterations - iterations) - 1):
+            x = b + gamma * mdp.pushforward(policy * x.unsqueeze(-1))
+            iterations += 1
         y = b + gamma * mdp.pushforward(policy * x.unsqueeze(-1))
-        bound = c * (y - x).abs().sum(-1)
+        iterations += 1
+        ratio = c * (y - x).abs().sum(-1) / (tolerance * scale)
         x = y
-        if bool((bound <= tolerance * scale).all()):
+        worst = float(ratio.max())
+        if worst <= 1.0:
             return x
-        if not bool(torch.isfinite(bound).all()):
+        if not math.isfinite(worst):
             break
+        gap = _next_gap(previous, worst, gap, 1.0)
+        previous = worst
     warnings.warn(
         f"visitation solve did not reach tolerance {tolerance:g} in {iterations} sweeps", RuntimeWarning, stacklevel=3
     )
