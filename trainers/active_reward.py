@@ -37,7 +37,8 @@ class ActiveRewardTrainerConfig:
     # The rater.
     rater: str = "expert"
     rater_noise: float | None = None  # None: the task's default (5-10 % of the initial reward spread)
-    rater_rounding: bool = False
+    rater_scale: list[float] | None = None  # e.g. [0, 10]: ratings mapped onto this scale
+    rater_rounding: bool = False  # round onto the scale's integers (needs rater_scale)
     # Query selection.
     candidates: str = "current"
     top_k: int = 1
@@ -77,6 +78,7 @@ def make_rater(cfg: ActiveRewardTrainerConfig, task: Any) -> Any:
         return ProgrammedExpert(
             task,
             noise_std=cfg.rater_noise,
+            scale=None if cfg.rater_scale is None else (float(cfg.rater_scale[0]), float(cfg.rater_scale[1])),
             rounding=cfg.rater_rounding,
             generator=torch.Generator().manual_seed(1_000_003 + cfg.seed),
         )
