@@ -105,9 +105,7 @@ def run_irl(cfg: IRLTrainerConfig, *, logger: RunLogger | None = None) -> IRLRun
     world = build_world(cfg.env, cfg.size, generator=generator, determinism=cfg.determinism, discount=cfg.discount)
     length = cfg.demo_length or (8 if cfg.env == "objectworld" else 32)
     expert = soft_value_iteration(world.mdp, world.reward).policy
-    demos = sample_demonstrations(
-        world.mdp, expert, num_trajectories=cfg.demos, horizon=length, generator=generator
-    )
+    demos = sample_demonstrations(world.mdp, expert, num_trajectories=cfg.demos, horizon=length, generator=generator)
     start = time.perf_counter()
     if cfg.method == "maxent":
         result = maxent_irl(world.mdp, world.features, demos)

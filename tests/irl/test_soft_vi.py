@@ -23,7 +23,9 @@ from rewardgp.irl.soft_vi import (
 
 def _lists(mdp):
     succ, prob = mdp.successors.tolist(), mdp.probabilities.tolist()
-    return [[list(zip(succ[s][a], prob[s][a], strict=True)) for a in range(mdp.num_actions)] for s in range(mdp.num_states)]
+    return [
+        [list(zip(succ[s][a], prob[s][a], strict=True)) for a in range(mdp.num_actions)] for s in range(mdp.num_states)
+    ]
 
 
 def plain_soft_vi(mdp, reward, sweeps=3000, hard=False):
@@ -235,7 +237,8 @@ def test_maxent_gradient_is_demonstrated_minus_expected_visitation(generator):
     features = torch.randn(15, 5, generator=generator, dtype=torch.float64)
     w = torch.randn(5, generator=generator, dtype=torch.float64, requires_grad=True)
     demos = Demonstration(
-        states=torch.randint(0, 15, (6, 5), generator=generator), actions=torch.randint(0, 4, (6, 5), generator=generator)
+        states=torch.randint(0, 15, (6, 5), generator=generator),
+        actions=torch.randint(0, 4, (6, 5), generator=generator),
     )
     counts = demos.state_action_counts(mdp)
 
@@ -263,9 +266,7 @@ def test_finite_horizon_gradcheck(generator):
     mdp = random_mdp(6, 2, branch_factor=2, discount=0.95, generator=generator)
     reward = torch.randn(6, generator=generator, dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(
-        lambda r: state_visitation_finite(
-            mdp, soft_value_iteration_finite(mdp, r, horizon=4).policy, horizon=4
-        ),
+        lambda r: state_visitation_finite(mdp, soft_value_iteration_finite(mdp, r, horizon=4).policy, horizon=4),
         (reward,),
     )
 
