@@ -166,27 +166,46 @@ class TabularMDP:
     def expected(self, values: Tensor) -> Tensor:
         """``E[values(s') | s, a]``: ``... x S`` in, ``... x S x A`` out (differentiable).
 
-        The result is a strided view of action-major memory (see ``_csr_pair``).
+        The result is a strided view of action-major memory (see :meth:`expected_by_action`).
+        """
+        return self.expected_by_action(values).transpose(-1, -2)
+
+    def expected_by_action(self, values: Tensor) -> Tensor:
+        """``E[values(s') | s, a]`` in action-major layout: ``... x S`` in, ``... x A x S`` out.
+
+        Reductions over actions (logsumexp, max, a policy's mean) are 2-3x faster over the
+        contiguous rows of this layout than over the last dimension of ``S x A``.
         """
         num_states, num_actions = self.num_states, self.num_actions
-        if values.dim() == 1 and not values.requires_grad:
-            return (self._forward @ values).view(num_actions, num_states).t()
+        if values.dim() == 1:
+            if values.requires_grad:
+                out = _SparseProduct.apply(self._forward, self._backward, values[:, None]).squeeze(-1)
+            else:
+                out = self._forward @ values
+            return out.view(num_actions, num_states)
         batch = values.shape[:-1]
         flat = values.reshape(-1, num_states).t().contiguous()
         out = _SparseProduct.apply(self._forward, self._backward, flat)  # (A S) x B
-        return out.view(num_actions, num_states, -1).permute(2, 1, 0).reshape(*batch, num_states, num_actions)
+        return out.t().reshape(*batch, num_actions, num_states)
 
     def pushforward(self, weights: Tensor) -> Tensor:
         """``sum_{s,a} weights(s, a) P(s' | s, a)``: ``... x S x A`` in, ``... x S`` out.
 
         With ``weights = D(s) pi(a | s)`` this is the next-state distribution.
         """
+        return self.pushforward_by_action(weights.transpose(-1, -2))
+
+    def pushforward_by_action(self, weights: Tensor) -> Tensor:
+        """:meth:`pushforward` for action-major weights ``... x A x S``."""
         num_states, num_actions = self.num_states, self.num_actions
-        if weights.dim() == 2 and not weights.requires_grad:
-            return self._backward @ weights.t().reshape(-1)
+        if weights.dim() == 2:
+            if weights.requires_grad:
+                flat = weights.reshape(num_actions * num_states, 1).contiguous()
+                return _SparseProduct.apply(self._backward, self._forward, flat).squeeze(-1)
+            return self._backward @ weights.reshape(-1)
         batch = weights.shape[:-2]
-        flat = weights.reshape(-1, num_states, num_actions).permute(2, 1, 0).reshape(num_actions * num_states, -1)
-        out = _SparseProduct.apply(self._backward, self._forward, flat.contiguous())  # S x B
+        flat = weights.reshape(-1, num_actions * num_states).t().contiguous()
+        out = _SparseProduct.apply(self._backward, self._forward, flat)  # S x B
         return out.t().reshape(*batch, num_states)
 
     def sample_next(self, states: Tensor, actions: Tensor, *, generator: torch.Generator | None = None) -> Tensor:

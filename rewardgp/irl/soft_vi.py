@@ -183,15 +183,15 @@ def soft_value_iteration_finite(mdp: TabularMDP, reward: Tensor, *, horizon: int
     ``V_t = logsumexp_a Q_t``. Differentiated by autograd through the ``horizon`` sweeps.
     """
     _check_horizon(horizon)
-    r = state_action_reward(mdp, reward)
-    value = torch.zeros(r.shape[:-1], dtype=r.dtype, device=r.device)
+    r = state_action_reward(mdp, reward).transpose(-1, -2)  # action-major: ... x A x S
+    value = torch.zeros(r.shape[:-2] + r.shape[-1:], dtype=r.dtype, device=r.device)
     qs, vs = [], []
     for _ in range(horizon):
-        q = r + mdp.discount * mdp.expected(value)
-        value = torch.logsumexp(q, -1)
+        q = torch.add(r, mdp.expected_by_action(value), alpha=mdp.discount)
+        value = torch.logsumexp(q, -2)
         qs.append(q)
         vs.append(value)
-    q_values = torch.stack(qs[::-1], dim=-3)
+    q_values = torch.stack(qs[::-1], dim=-3).transpose(-1, -2)
     values = torch.stack(vs[::-1], dim=-2)
     return FiniteSoftSolution(values=values, q_values=q_values, log_policy=q_values - values.unsqueeze(-1))
 
@@ -330,9 +330,10 @@ def state_visitation_finite(mdp: TabularMDP, policy: Tensor, *, horizon: int, in
     policy = _policy_per_step(mdp, policy, horizon)
     d = mdp.initial if initial is None else _check_start(mdp, initial)
     d = d.expand(*torch.broadcast_shapes(policy.shape[:-3], d.shape[:-1]), mdp.num_states)
+    by_action = policy.transpose(-1, -2)
     out = [d]
     for t in range(horizon - 1):
-        d = mdp.pushforward(d.unsqueeze(-1) * policy[..., t, :, :])
+        d = mdp.pushforward_by_action(d.unsqueeze(-2) * by_action[..., t, :, :])
         out.append(d)
     return torch.stack(out, dim=-2)
 
@@ -351,14 +352,15 @@ def check_policy(mdp: TabularMDP, policy: Tensor) -> Tensor:
             f"got {policy.dtype}, {policy.device}"
         )
     with torch.no_grad():
-        check_finite("policy", policy)
-        if (policy < 0).any():
-            raise ValueError("policy must be non-negative")
+        # Two passes over the policy: a non-finite entry makes its row's sum non-finite.
         rows = policy.sum(-1)
-        bad = (rows - 1).abs() > 1e-6
-        if bad.any():
+        if not float((rows - 1).abs().max()) <= 1e-6:
+            check_finite("policy", policy)
+            bad = (rows - 1).abs() > 1e-6
             index = tuple(int(i) for i in bad.nonzero()[0])
             raise ValueError(f"policy rows must sum to 1; the row at {index} sums to {rows[index].item()}")
+        if float(policy.min()) < 0:
+            raise ValueError(f"policy must be non-negative; got {float(policy.min())}")
     return policy
 
 
