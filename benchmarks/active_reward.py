@@ -252,7 +252,7 @@ def main() -> None:
     )
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--seed-offset", type=int, default=0)
-    parser.add_argument("--iterations", type=int, default=40)
+    parser.add_argument("--iterations", type=int, default=150)
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
     base = ActiveConfig()

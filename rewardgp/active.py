@@ -75,10 +75,10 @@ class ActiveConfig:
     ucb_beta: float = 2.0
     hedge_eta: float = 1.0
     epsilon: float = 0.5
-    reuse: int = 1
-    covariance: str = "full"
+    reuse: int = 5
+    covariance: str = "diagonal"
     shrinkage: float = 0.0
-    entropy_bound: float | None = None
+    entropy_bound: float | None = 0.5
     ard: bool = False
     eval_rollouts: int = 100
 

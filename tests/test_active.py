@@ -178,3 +178,19 @@ def test_bad_config():
     with pytest.raises(ValueError, match="initial_ratings must be >= 2"):
         ActiveConfig(initial_ratings=1)
     assert math.isfinite(ActiveConfig().threshold)
+
+
+def test_via_point_learns_from_ratings_on_a_tiny_budget():
+    from rewardgp.raters.expert import ProgrammedExpert
+    from rewardgp.tasks.via_point import ViaPointTask
+
+    task = ViaPointTask()
+    rater = ProgrammedExpert(task, generator=torch.Generator().manual_seed(0))
+    learner = ActiveRewardLearner(task, rater, ActiveConfig(), seed=0)
+    initial = learner.evaluate()
+    for _ in range(25):
+        learner.step()
+    final = learner.evaluate()
+    # The initial policy scores about -10; a learner that ignores the ratings stays there.
+    assert final > initial + 5.0, (initial, final)
+    assert learner.num_queries <= 40

@@ -30,7 +30,7 @@ class ActiveRewardTrainerConfig:
     acquisition: str = "ucb"
     threshold: float = 1.5
     seed: int = 0
-    iterations: int = 40
+    iterations: int = 150
     run_dir: str = "runs/active_reward/${task}_${acquisition}_l${threshold}_s${seed}"
     resume: bool = False
     oracle: bool = True
@@ -50,10 +50,10 @@ class ActiveRewardTrainerConfig:
     # REPS.
     rollouts_per_iteration: int = 30
     epsilon: float = 0.5
-    reuse: int = 1
-    covariance: str = "full"
+    reuse: int = 5
+    covariance: str = "diagonal"
     shrinkage: float = 0.0
-    entropy_bound: float | None = None
+    entropy_bound: float | None = 0.5
     # Evaluation and output.
     eval_rollouts: int = 100
     plot_every: int = 5
