@@ -146,7 +146,8 @@ def soft_value_iteration(
     Args:
         mdp: The MDP (``discount < 1``).
         reward: ``... x S`` or ``... x S x A`` rewards.
-        tolerance: Guaranteed sup-norm error of ``V`` at the stop.
+        tolerance: Guaranteed sup-norm error of ``V`` at the stop (raised to what float
+            rounding can certify, a few ulps of ``max |V|`` times ``gamma / (1 - gamma)``).
         max_iterations: A bound on sweeps; reaching it warns and returns ``converged=False``.
         initial_values: ``... x S`` values to start from (a warm start); zeros by default.
         implicit: Differentiate by implicit differentiation at the fixed point (one linear
@@ -396,10 +397,12 @@ def _iterate_values(sweep, v: Tensor, discount: float, tolerance: float, max_ite
             half_width = c * float(delta.abs().max().detach())
         if not math.isfinite(half_width):
             break
-        if half_width <= tolerance:
+        # Rounding bounds what can be certified: a few ulps of the largest value, times c.
+        floor = 16.0 * c * torch.finfo(w.dtype).eps * float(w.abs().max().detach())
+        if half_width <= max(tolerance, floor):
             converged = True
             break
-        gap = _next_gap(previous, half_width, gap, tolerance)
+        gap = _next_gap(previous, half_width, gap, max(tolerance, floor))
         previous = half_width
     if not converged:
         warnings.warn(

@@ -296,3 +296,14 @@ def test_float32_solves_follow_the_mdp_dtype(generator):
     solution = soft_value_iteration(mdp, torch.randn(20, generator=generator), tolerance=1e-4)
     assert solution.values.dtype == torch.float32
     torch.testing.assert_close(state_visitation(mdp, solution.policy, tolerance=1e-6).sum(), torch.tensor(10.0))
+
+
+def test_huge_rewards_converge_to_what_rounding_allows(mdp, generator, recwarn):
+    # L-BFGS line searches try huge rewards; the absolute tolerance cannot be certified
+    # below a few ulps of |V|, and the solve must stop there rather than spin.
+    reward = 1e9 * torch.randn(12, generator=generator, dtype=torch.float64)
+    solution = soft_value_iteration(mdp, reward, tolerance=1e-10)
+    assert solution.converged and solution.iterations < 2000
+    hard = value_iteration(mdp, reward, tolerance=1e-10)
+    torch.testing.assert_close(solution.values, hard.values, rtol=1e-9, atol=0)
+    assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]
