@@ -135,6 +135,28 @@ print(json.dumps({"seconds": seconds, "times": times, "visits": visits, "tol_sec
                   "peak_mb": (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base) / 1024}))
 """
 
+GPIRL_FIT = r"""
+import json, time
+import torch
+torch.set_num_threads(1)
+from rewardgp.irl.demonstrations import sample_demonstrations
+from rewardgp.irl.gpirl import gpirl
+from rewardgp.irl.metrics import expected_value_difference
+from rewardgp.irl.soft_vi import soft_value_iteration
+from rewardgp.tasks.objectworld import objectworld
+g = torch.Generator().manual_seed(0)
+world = objectworld(32, generator=g)
+expert = soft_value_iteration(world.mdp, world.reward).policy
+demos = sample_demonstrations(world.mdp, expert, num_trajectories=16, horizon=8, generator=g)
+start = time.perf_counter()
+result = gpirl(world.mdp, world.features, demos, generator=g)
+seconds = time.perf_counter() - start
+print(json.dumps({"seconds": seconds, "inducing": int(result.inducing_states.numel()),
+                  "demonstrated": int(torch.unique(demos.states).numel()),
+                  "evaluations": result.optimization.evaluations,
+                  "evd": float(expected_value_difference(world.mdp, world.reward, result.reward))}))
+"""
+
 
 def bandwidth(repeats: int = 5) -> tuple[float, float]:
     """This machine's memory bandwidth on one thread: (read GB/s from a sum, copy GB/s counting
@@ -153,6 +175,7 @@ def main() -> None:
     parser.add_argument("--sizes", type=int, nargs="+", default=[1024, 4096, 16384, 65536])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--peer-python", default=".venv-bench/bin/python")
+    parser.add_argument("--gpirl", action=argparse.BooleanOptionalAction, default=True, help="time one GPIRL fit")
     args = parser.parse_args()
     set_threads(1)
     root = Path(__file__).parents[1]
@@ -216,6 +239,15 @@ def main() -> None:
         "1e-8 (MacQueen bounds) plus visitation to 1e-8. sweep: one soft Bellman backup; GB/s = (CSR bytes + "
         "Q written and read) / sweep time."
     )
+    if args.gpirl:
+        done = subprocess.run([sys.executable, "-c", GPIRL_FIT], check=True, capture_output=True, text=True, cwd=root)
+        fit = json.loads(done.stdout.strip().splitlines()[-1])
+        print(
+            f"GPIRL fit, objectworld 32 x 32, 16 demonstrations of 8 steps, seed 0: {fit['seconds']:.1f} s "
+            f"({fit['inducing']} inducing states: the {fit['demonstrated']} demonstrated ones plus random ones up "
+            f"to 64, as the reference; {fit['evaluations']} objective evaluations), EVD {fit['evd']:.3f}"
+        )
+        rows.append({"gpirl_fit": fit})
     Path(root / "benchmarks" / "results").mkdir(exist_ok=True)
     (root / "benchmarks" / "results" / "irl_speed.json").write_text(json.dumps(rows, indent=2) + "\n")
 
