@@ -34,6 +34,7 @@ Inducing states are the demonstrated states plus random others up to 64.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -193,7 +194,7 @@ def gpirl(
     *,
     config: GPIRLConfig | None = None,
     generator: torch.Generator | None = None,
-    callback=None,
+    callback: Callable[[str, int, float], None] | None = None,
 ) -> GPIRLResult:
     """Fit GPIRL to demonstrations (``gpirlrun.m``).
 
