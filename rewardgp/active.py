@@ -34,6 +34,7 @@ from rewardgp.acquisition import (
 )
 from rewardgp.models import RewardGP
 from rewardgp.policy import EpisodicREPS, LinearGaussianPolicy, mixture_log_importance, reps_weights_batch
+from rewardgp.raters.store import RatingStore
 from rewardgp.tasks.base import EpisodicTask, Rollouts
 
 ACQUISITION_CHOICES = ("pi", "ei", "ucb", "hedge", "epd", "random", "all", "oracle")
@@ -148,11 +149,25 @@ class ActiveRewardLearner:
         rater: Something with ``rate(rollouts) -> n ratings`` (``nan`` = skipped).
         config: The loop's configuration.
         seed: Seeds the learning generator; the evaluation uses its own fixed stream.
+        store: The run's :class:`~rewardgp.raters.store.RatingStore`, or ``None``. With a store,
+            every executed rollout is recorded there, every question is asked through it and
+            every answer committed to it before the learner uses it; a resumed learner
+            re-executing an interrupted iteration gets the answers given before from the store
+            instead of asking again.
     """
 
-    def __init__(self, task: EpisodicTask, rater: Any, config: ActiveConfig, *, seed: int = 0) -> None:
+    def __init__(
+        self,
+        task: EpisodicTask,
+        rater: Any,
+        config: ActiveConfig,
+        *,
+        seed: int = 0,
+        store: RatingStore | None = None,
+    ) -> None:
         self.task = task
         self.rater = rater
+        self.store = store
         self.config = config
         self.seed = seed
         self.generator = torch.Generator().manual_seed(seed)
@@ -185,7 +200,19 @@ class ActiveRewardLearner:
     def _ask(self, indices: Tensor, *, kind: str, selection: Any = None) -> int:
         """Ask the rater about library entries; every answer is recorded before use."""
         rollouts = self.rollouts[self.library.rollout_ids[indices]]
-        values = torch.as_tensor(self.rater.rate(rollouts), dtype=self.library.dtype).reshape(-1)
+        if self.store is None:
+            values = torch.as_tensor(self.rater.rate(rollouts), dtype=self.library.dtype).reshape(-1)
+        else:
+            nominated = selection.query if selection is not None else None
+            values = self.store.ask(
+                self.rater,
+                rollouts,
+                rollout_ids=self.library.rollout_ids[indices],
+                iteration=self.iteration,
+                kind=kind,
+                acquisition_value=nominated.acquisition_value if nominated is not None else math.nan,
+                ratio=nominated.ratio if nominated is not None else math.nan,
+            ).to(self.library.dtype)
         if values.shape[0] != indices.numel():
             raise ValueError(f"the rater returned {values.shape[0]} ratings for {indices.numel()} rollouts")
         given = 0
@@ -317,6 +344,8 @@ class ActiveRewardLearner:
         start = int(self.library.rollout_ids.max()) + 1 if len(self.library) else 0
         ids = torch.arange(start, start + len(batch))
         indices = self.library.add(batch.outcomes.to(self.library.dtype), iteration=self.iteration, rollout_ids=ids)
+        if self.store is not None:
+            self.store.record_rollouts(batch, rollout_ids=ids, iteration=self.iteration)
         self.rollouts = batch if self.rollouts is None else Rollouts.cat([self.rollouts, batch])
         self.batches.append((self.policy, indices))
         self.batches = self.batches[-cfg.reuse :]
@@ -416,6 +445,8 @@ class ActiveRewardLearner:
         self.batches = [(LinearGaussianPolicy(*p), i) for p, i in state["batches"]]
         if state.get("rater") is not None and hasattr(self.rater, "load_state_dict"):
             self.rater.load_state_dict(state["rater"])
+        if self.store is not None:
+            self.store.verify_library(self.library, iteration=self.iteration)
 
 
 class _RandomScores(AcquisitionFunction):

@@ -20,9 +20,11 @@ from tqdm.auto import tqdm
 
 from rewardgp.active import ActiveConfig, ActiveRewardLearner, IterationStats
 from rewardgp.logging import RunLogger, atomic_save, load_checkpoint, write_json
+from rewardgp.raters.store import RatingStore
 from rewardgp.tasks.base import EpisodicTask
 
 CHECKPOINT = "checkpoint.pt"
+STORE = "ratings.sqlite"
 
 
 def _history_row(stats: IterationStats) -> dict[str, Any]:
@@ -50,7 +52,8 @@ def run_learner(
     run_dir.mkdir(parents=True, exist_ok=True)
     path = run_dir / CHECKPOINT
     state = load_checkpoint(path) if resume else None
-    if state is None and path.exists() and not resume:
+    stored = learner.store is not None and not learner.store.is_empty()
+    if state is None and (path.exists() or stored) and not resume:
         raise ValueError(f"{run_dir} already holds a run; pass resume=true to continue it, or use another run_dir")
     if state is not None:
         learner.load_state_dict(state["learner"])
@@ -121,6 +124,7 @@ def run_experiment(
     progress: bool = True,
     hparams: dict[str, Any] | None = None,
     on_iteration: Callable[[ActiveRewardLearner, IterationStats], None] | None = None,
+    store: RatingStore | None = None,
 ) -> dict[str, Any]:
     """A full run: the learner, the oracle with the same seed, ``summary.json``.
 
@@ -137,6 +141,10 @@ def run_experiment(
         progress: Show tqdm progress bars.
         hparams: Extra configuration to record in TensorBoard's HParams tab.
         on_iteration: Called after each learner iteration (after its checkpoint).
+        store: The learner's rating store; by default ``run_dir/ratings.sqlite``, opened here
+            and closed at the end. Every rollout, question and answer goes there before the
+            learner uses it, so that a run killed at any moment resumes (``resume=True``)
+            without losing a rating or asking a question twice.
 
     Returns:
         The summary written to ``run_dir/summary.json``.
@@ -145,17 +153,25 @@ def run_experiment(
     if iterations < 1:
         raise ValueError(f"iterations must be >= 1; got {iterations}")
     start = time.perf_counter()
-    learner = ActiveRewardLearner(task, rater, config, seed=seed)
-    result = run_learner(
-        learner,
-        iterations=iterations,
-        run_dir=run_dir,
-        resume=resume,
-        tag=config.acquisition,
-        plot_every=plot_every,
-        progress=progress,
-        on_iteration=on_iteration,
-    )
+    own_store = store is None
+    store = RatingStore(run_dir / STORE) if own_store else store
+    try:
+        if resume or store.is_empty():
+            store.bind_run(config=asdict(config), seed=seed, iterations=iterations)
+        learner = ActiveRewardLearner(task, rater, config, seed=seed, store=store)
+        result = run_learner(
+            learner,
+            iterations=iterations,
+            run_dir=run_dir,
+            resume=resume,
+            tag=config.acquisition,
+            plot_every=plot_every,
+            progress=progress,
+            on_iteration=on_iteration,
+        )
+    finally:
+        if own_store:
+            store.close()
     oracle_result = None
     if oracle and config.acquisition != "oracle":
         oracle_cfg = ActiveConfig(**{**asdict(config), "acquisition": "oracle"})

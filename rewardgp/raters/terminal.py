@@ -1,0 +1,114 @@
+"""A person rating at the terminal: the question is printed, a number is read.
+
+    python -m trainers.active_reward rater=terminal run_dir=runs/mine
+
+Each question shows which it is (and how many the learner expects to ask), the rollout's
+outcome features and, for a task that renders (the via-point arm), the path of an animated
+GIF of the movement to open in an image viewer. An answer that is not a number on the scale
+is refused with the reason and asked again; ``s`` skips the rollout.
+"""
+
+from __future__ import annotations
+
+import builtins
+import math
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import TYPE_CHECKING, TextIO
+
+from rewardgp.raters.human import (
+    HumanRater,
+    Question,
+    RaterClosed,
+    RatingScale,
+    Renderer,
+    outcome_lines,
+    render_animation,
+)
+from rewardgp.tasks.base import Rollouts
+
+if TYPE_CHECKING:
+    from rewardgp.raters.store import RatingStore
+
+SKIP_WORDS = ("s", "skip")
+
+
+class TerminalRater(HumanRater):
+    """Asks at the terminal, re-asking until the answer is a number on the scale or a skip.
+
+    Args:
+        scale: The rating scale (``(low, high)`` or a :class:`RatingScale`); 0 .. 10 by default.
+        outcome_names: Names of the outcome features, shown with their values.
+        render: ``render(rollouts, index, every=...) -> frames x H x W x 3`` (a task's
+            ``render``), or ``None`` to show the features only.
+        render_dir: Where the animations go (needed with ``render``).
+        read_line: Reads one answer given a prompt (``input`` by default); end of input
+            (``EOFError``) stops the run with :class:`RaterClosed`.
+        output: Where questions and messages are written (standard output by default).
+        frames_every: Render every this many steps of the movement.
+    """
+
+    name = "terminal"
+
+    def __init__(
+        self,
+        *,
+        scale: RatingScale | tuple[float, float] | None = None,
+        outcome_names: tuple[str, ...] | None = None,
+        render: Renderer | None = None,
+        render_dir: str | Path | None = None,
+        read_line: Callable[[str], str] | None = None,
+        output: TextIO | None = None,
+        frames_every: int = 2,
+    ) -> None:
+        super().__init__(scale=scale)
+        if render is not None and render_dir is None:
+            raise ValueError("render_dir must be given with render: the animation is written there to be opened")
+        self.outcome_names = outcome_names
+        self.render = render
+        self.render_dir = None if render_dir is None else Path(render_dir)
+        self.read_line = read_line if read_line is not None else builtins.input
+        self.output = output
+        self.frames_every = frames_every
+
+    def _print(self, text: str = "") -> None:
+        out = self.output if self.output is not None else sys.stdout
+        print(text, file=out, flush=True)
+
+    def ask(self, rollout: Rollouts, question: Question, *, store: RatingStore | None = None) -> float:
+        """Print the question, read answers until one is valid; ``nan`` when skipped."""
+        self._print()
+        self._print(
+            f"{question.progress().capitalize()}: rollout {question.rollout_id}, iteration {question.iteration}"
+        )
+        for name, value in outcome_lines(rollout, self.outcome_names):
+            self._print(f"  {name:>12} = {value}")
+        if self.render is not None:
+            render_animation(
+                self.render,
+                rollout,
+                rollout_id=question.rollout_id,
+                render_dir=self.render_dir,
+                store=store,
+                every=self.frames_every,
+            )
+            self._print(f"  animation: {self.render_dir / f'rollout_{question.rollout_id}.gif'}")
+        prompt = f"Rating {self.scale.describe()} (s to skip): "
+        while True:
+            try:
+                text = self.read_line(prompt)
+            except EOFError as err:
+                raise RaterClosed(
+                    "no more input at the terminal: the run stops here; every rating so far is in the store "
+                    "(resume the run with resume=true)"
+                ) from err
+            if text.strip().lower() in SKIP_WORDS:
+                self._print("  skipped")
+                return math.nan
+            try:
+                value = self.scale.parse(text)
+            except ValueError as err:
+                self._print(f"  {err}; please answer again (or s to skip)")
+                continue
+            return value
