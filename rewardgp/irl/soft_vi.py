@@ -213,8 +213,9 @@ def value_iteration(
     with torch.no_grad():
         r = state_action_reward(mdp, reward.detach())
         v0 = torch.zeros(r.shape[:-1], dtype=r.dtype, device=r.device)
+        r_by_action = r.transpose(-1, -2).contiguous()
         values, iterations, converged = _iterate_values(
-            lambda v: torch.add(r, mdp.expected(v), alpha=mdp.discount).amax(-1),
+            lambda v: torch.add(r_by_action, mdp.expected_by_action(v), alpha=mdp.discount).amax(-2),
             v0,
             mdp.discount,
             tolerance,
@@ -422,9 +423,9 @@ def _next_gap(previous: float | None, current: float, gap: int, tolerance: float
     return int(min(max(needed * 0.9, 1.0), 32.0))
 
 
-def _policy_expected(mdp: TabularMDP, policy: Tensor, x: Tensor) -> Tensor:
-    """``P_pi x``: ``sum_a pi(a | s) E[x(s') | s, a]``."""
-    return (policy * mdp.expected(x)).sum(-1)
+def _policy_expected(mdp: TabularMDP, policy_by_action: Tensor, x: Tensor) -> Tensor:
+    """``P_pi x``: ``sum_a pi(a | s) E[x(s') | s, a]``, the policy given as ``... x A x S``."""
+    return (policy_by_action * mdp.expected_by_action(x)).sum(-2)
 
 
 def _solve_values(
@@ -433,8 +434,9 @@ def _solve_values(
     """``x = (I - gamma P_pi)^-1 b`` by MacQueen-accelerated iteration; the sup-norm tolerance is
     absolute, or relative to ``||b||_inf / (1 - gamma)`` (for adjoints, whose scale is arbitrary)."""
     scale = max(float(b.abs().max()) / (1.0 - mdp.discount), 1e-300) if relative else 1.0
+    policy_by_action = policy.transpose(-1, -2).contiguous()
     x, _, _ = _iterate_values(
-        lambda v: b + mdp.discount * _policy_expected(mdp, policy, v),
+        lambda v: b + mdp.discount * _policy_expected(mdp, policy_by_action, v),
         torch.zeros_like(b),
         mdp.discount,
         tolerance * scale,
@@ -450,6 +452,7 @@ def _solve_flow(mdp: TabularMDP, policy: Tensor, b: Tensor, tolerance: float, ma
     below ``tolerance * ||b||_1 / (1 - gamma)`` for every batch entry.
     """
     gamma = mdp.discount
+    policy_by_action = policy.transpose(-1, -2).contiguous()
     x = b / (1.0 - gamma)
     scale = (b.abs().sum(-1) / (1.0 - gamma)).clamp_min(1e-300)
     c = gamma / (1.0 - gamma)
@@ -458,9 +461,9 @@ def _solve_flow(mdp: TabularMDP, policy: Tensor, b: Tensor, tolerance: float, ma
     gap = 1
     while iterations < max_iterations:
         for _ in range(min(gap, max_iterations - iterations) - 1):
-            x = b + gamma * mdp.pushforward(policy * x.unsqueeze(-1))
+            x = b + gamma * mdp.pushforward_by_action(policy_by_action * x.unsqueeze(-2))
             iterations += 1
-        y = b + gamma * mdp.pushforward(policy * x.unsqueeze(-1))
+        y = b + gamma * mdp.pushforward_by_action(policy_by_action * x.unsqueeze(-2))
         iterations += 1
         ratio = c * (y - x).abs().sum(-1) / (tolerance * scale)
         x = y
@@ -488,8 +491,9 @@ class _SoftFixedPoint(torch.autograd.Function):
     @staticmethod
     def forward(ctx, r, v0, mdp, tolerance, max_iterations, stats):  # type: ignore[override]
         with torch.no_grad():
+            r_by_action = r.transpose(-1, -2).contiguous()
             values, iterations, converged = _iterate_values(
-                lambda v: torch.logsumexp(torch.add(r, mdp.expected(v), alpha=mdp.discount), -1),
+                lambda v: torch.logsumexp(torch.add(r_by_action, mdp.expected_by_action(v), alpha=mdp.discount), -2),
                 v0,
                 mdp.discount,
                 tolerance,
