@@ -154,6 +154,11 @@ class ActiveRewardLearner:
             every answer committed to it before the learner uses it; a resumed learner
             re-executing an interrupted iteration gets the answers given before from the store
             instead of asking again.
+        reward_model: A fitted reward model to start from (reward transfer, e.g. one learned on
+            another object and loaded by :func:`rewardgp.models.io.load_reward_model`), or
+            ``None``. Its training ratings stay in every refit, before this run's own; no
+            initial ratings are asked, and with ``max_queries_per_iteration=0`` the policy
+            learns from it alone. A resumed learner must be given the same model.
     """
 
     def __init__(
@@ -164,7 +169,10 @@ class ActiveRewardLearner:
         *,
         seed: int = 0,
         store: RatingStore | None = None,
+        reward_model: RewardGP | None = None,
     ) -> None:
+        if reward_model is not None:
+            _check_reward_model(reward_model, task)
         self.task = task
         self.rater = rater
         self.store = store
@@ -181,7 +189,8 @@ class ActiveRewardLearner:
         )
         self.library = OutcomeLibrary(task.outcome_dim, dtype=W0.dtype, device=W0.device)
         self.rollouts: Rollouts | None = None
-        self.model: RewardGP | None = None
+        self.model: RewardGP | None = reward_model
+        self.reward_model = reward_model
         self.hedge = GPHedge(eta=config.hedge_eta, generator=self.generator) if config.acquisition == "hedge" else None
         self.ratings: list[Rating] = []
         self.skipped: set[int] = set()
@@ -236,6 +245,14 @@ class ActiveRewardLearner:
                 given += 1
         return given
 
+    def _training_data(self) -> tuple[Tensor, Tensor]:
+        """The rated outcomes and ratings a refit uses: a transferred model's first, then this run's."""
+        outcomes, ratings = self.library.rated_data()
+        if self.reward_model is None:
+            return outcomes, ratings
+        prior_outcomes = self.reward_model.outcomes.to(outcomes)
+        return torch.cat([prior_outcomes, outcomes]), torch.cat([self.reward_model.ratings.to(ratings), ratings])
+
     def _refit(self) -> None:
         outcomes, ratings = self.library.rated_data()
         if outcomes.shape[0] < 2:
@@ -243,20 +260,14 @@ class ActiveRewardLearner:
         if self.model is None:
             self.model = RewardGP(outcomes, ratings, ard=self.config.ard).fit()
             return
-        # A fresh model on all ratings warm-started from the last hyperparameters: the
-        # model is a function of (ratings, previous hyperparameters), so a resumed run
+        # The model is a function of (ratings, previous hyperparameters), so a resumed run
         # rebuilds exactly the same one.
-        previous = self.model
-        try:
-            self.model = previous._rebuild(outcomes, ratings).fit()
-        except Exception:  # a failed refit keeps the previous hyperparameters
-            self.model = previous._rebuild(outcomes, ratings)
-            self.model.eval()
+        self.model = self.model.refit(outcomes, ratings)
 
     def _acquisition(self, candidates: Tensor, weights_fn: Any) -> AcquisitionFunction:
         name = self.config.acquisition
         model = self.model
-        best = incumbent(model, self.library.rated_data()[0])
+        best = incumbent(model, self._training_data()[0])
         if name in ("pi", "ei", "ucb"):
             return acquisition_factory(name, beta=self.config.ucb_beta)(model, best)
         if name == "hedge":
@@ -366,12 +377,7 @@ class ActiveRewardLearner:
         self.policy = update.policy
         hyper: dict[str, float] = {}
         if self.model is not None:
-            h = self.model.hyperparameters()
-            hyper = {
-                "signal_std": h.signal_std,
-                "noise_std": h.noise_std,
-                "lengthscale_mean": float(h.lengthscale.mean()),
-            }
+            hyper = _hyperparameter_log(self.model)
         stats = IterationStats(
             iteration=self.iteration,
             queries=self.num_queries,
@@ -420,12 +426,19 @@ class ActiveRewardLearner:
             "skipped": sorted(self.skipped),
             "batches": [((b.weights, b.covariance), i) for b, i in self.batches],
             "rater": self.rater.state_dict() if hasattr(self.rater, "state_dict") else None,
+            "reward_model_ratings": None if self.reward_model is None else int(self.reward_model.ratings.numel()),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore a :meth:`state_dict`; the config must match."""
         if state["config"] != asdict(self.config):
             raise ValueError("the checkpoint was written with another configuration; start a new run_dir")
+        mine = None if self.reward_model is None else int(self.reward_model.ratings.numel())
+        if state.get("reward_model_ratings") != mine:
+            raise ValueError(
+                f"the checkpoint started from a reward model with {state.get('reward_model_ratings')} ratings; "
+                f"this learner was given one with {mine}: resume with the same reward_model"
+            )
         self.seed = state["seed"]
         self.iteration = state["iteration"]
         self.generator.set_state(state["generator"])
@@ -434,8 +447,11 @@ class ActiveRewardLearner:
         self.rollouts = state["rollouts"]
         self.model = None
         if state["model"] is not None:
-            outcomes, ratings = self.library.rated_data()
-            self.model = RewardGP(outcomes, ratings, ard=self.config.ard)
+            outcomes, ratings = self._training_data()
+            if self.reward_model is None:
+                self.model = RewardGP(outcomes, ratings, ard=self.config.ard)
+            else:
+                self.model = self.reward_model._new_like(outcomes, ratings)
             self.model.load_state_dict(state["model"])
             self.model.eval()
         if self.hedge is not None and state["hedge"] is not None:
@@ -447,6 +463,25 @@ class ActiveRewardLearner:
             self.rater.load_state_dict(state["rater"])
         if self.store is not None:
             self.store.verify_library(self.library, iteration=self.iteration)
+
+
+def _check_reward_model(model: Any, task: EpisodicTask) -> None:
+    if not isinstance(model, RewardGP):
+        raise ValueError(f"reward_model must be a fitted RewardGP; got {type(model).__name__}")
+    if model.outcome_dim != task.outcome_dim:
+        raise ValueError(
+            f"reward_model must model the task's {task.outcome_dim} outcome features; got {model.outcome_dim}"
+        )
+
+
+def _hyperparameter_log(model: RewardGP) -> dict[str, float]:
+    """The GP hyperparameters to log; only the noise for kernels without one lengthscale per outcome
+    (a deep kernel's lengthscales live in its feature space)."""
+    try:
+        h = model.hyperparameters()
+    except (TypeError, RuntimeError):
+        return {"noise_std": float(model.noise_std)}
+    return {"signal_std": h.signal_std, "noise_std": h.noise_std, "lengthscale_mean": float(h.lengthscale.mean())}
 
 
 class _RandomScores(AcquisitionFunction):

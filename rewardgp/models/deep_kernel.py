@@ -62,6 +62,10 @@ class DeepKernelRewardGP(RewardGP):
         hidden: Hidden sizes of the default network.
         generator: Seeds the default network's weights.
         noise_lower: Lower bound of the (standardised) noise variance.
+        normalize_inputs: Apply ``Normalize`` before the network.
+        covar_module: The kernel on the features; default a scaled squared exponential.
+        ard: With the default kernel, one lengthscale per feature.
+        priors: The log-normal prior on the noise (see :class:`RewardGP`).
     """
 
     def __init__(
@@ -77,6 +81,7 @@ class DeepKernelRewardGP(RewardGP):
         normalize_inputs: bool = True,
         covar_module: Any = None,
         ard: bool = True,
+        priors: bool = True,
     ) -> None:
         outcomes = torch.as_tensor(outcomes)
         if feature_extractor is None:
@@ -89,7 +94,13 @@ class DeepKernelRewardGP(RewardGP):
         if covar_module is None:
             covar_module = squared_exponential(feature_dim, ard=ard)
         super().__init__(
-            outcomes, ratings, covar_module=covar_module, noise_lower=noise_lower, normalize_inputs=normalize_inputs
+            outcomes,
+            ratings,
+            covar_module=covar_module,
+            ard=ard,
+            priors=priors,
+            noise_lower=noise_lower,
+            normalize_inputs=normalize_inputs,
         )
         self.feature_extractor = feature_extractor
         self._config.update(feature_extractor=feature_extractor, feature_dim=feature_dim, hidden=tuple(hidden))

@@ -19,6 +19,7 @@ from gpytorch.constraints import GreaterThan
 from gpytorch.kernels import Kernel, ScaleKernel
 from gpytorch.likelihoods import GaussianLikelihood
 from gpytorch.mlls import ExactMarginalLogLikelihood
+from gpytorch.priors import LogNormalPrior
 from torch import Tensor
 
 from rewardgp._checks import as_tensor, check_finite, check_like, check_nonempty, check_same_length
@@ -82,6 +83,11 @@ class RewardGP(SingleTaskGP):
         covar_module: Any GPyTorch kernel on ``d`` inputs; default
             :func:`~rewardgp.models.kernels.squared_exponential`.
         ard: With the default kernel, one lengthscale per outcome dimension.
+        priors: Weak priors, BoTorch's defaults (Hvarfner et al. 2024): ``LogNormal(-4, 1)``
+            on the standardised noise variance and the dimension-scaled log-normal prior on
+            the lengthscales. With a handful of noisy ratings the plain maximum-likelihood
+            estimate often interpolates the noise (sigma_n -> 0), and then the lambda rule
+            asks about everything; ``priors=False`` is the paper's plain ML-II.
         noise_lower: Lower bound of the (standardised) noise variance.
         normalize_inputs: Apply ``Normalize``; turn off for inputs already on a unit scale.
     """
@@ -93,20 +99,25 @@ class RewardGP(SingleTaskGP):
         *,
         covar_module: Kernel | None = None,
         ard: bool = False,
+        priors: bool = True,
         noise_lower: float = 1e-6,
         normalize_inputs: bool = True,
     ) -> None:
         outcomes, ratings = check_outcomes_and_ratings(outcomes, ratings)
         d = outcomes.shape[-1]
-        if covar_module is None:
-            covar_module = squared_exponential(d, ard=ard)
         self._config: dict[str, Any] = {
             "covar_module": covar_module,
             "ard": ard,
+            "priors": priors,
             "noise_lower": noise_lower,
             "normalize_inputs": normalize_inputs,
         }
-        likelihood = GaussianLikelihood(noise_constraint=GreaterThan(noise_lower))
+        if covar_module is None:
+            covar_module = squared_exponential(d, ard=ard, lengthscale_prior=priors)
+        likelihood = GaussianLikelihood(
+            noise_constraint=GreaterThan(noise_lower),
+            noise_prior=LogNormalPrior(loc=-4.0, scale=1.0) if priors else None,
+        )
         likelihood.noise = max(0.1, 2 * noise_lower)  # standardised units
         super().__init__(
             outcomes,
@@ -143,6 +154,38 @@ class RewardGP(SingleTaskGP):
         fit_gpytorch_mll(mll, **kwargs)
         self.eval()
         return self
+
+    def log_marginal_likelihood(self) -> float:
+        """The (per-datum) exact log marginal likelihood plus log priors at the current hyperparameters."""
+        mll = ExactMarginalLogLikelihood(self.likelihood, self)
+        self.train()
+        with torch.no_grad():
+            value = mll(self(*self.train_inputs), self.train_targets)
+        self.eval()
+        return float(value)
+
+    def refit(self, outcomes: Tensor, ratings: Tensor) -> RewardGP:
+        """A model of this configuration fitted to ``(outcomes, ratings)``, from two starts.
+
+        One start is warm (these hyperparameters), one fresh (the default kernel's initial
+        values; a user's kernel and a deep kernel start warm only); the fit with the higher
+        marginal likelihood wins. Warm starts alone can stay for good in a poor optimum found
+        on the first few ratings (an interpolating, noise-free fit, say).
+        """
+        warm = self._rebuild(outcomes, ratings)
+        starts = [warm]
+        if self._config.get("covar_module") is None and not hasattr(self, "feature_extractor"):
+            starts.append(self._new_like(outcomes, ratings))  # the default kernel, fresh
+        candidates = []
+        for model in starts:
+            try:
+                candidates.append((model.fit().log_marginal_likelihood(), model))
+            except Exception:  # a failed fit is not a candidate
+                continue
+        if not candidates:
+            warm.eval()
+            return warm
+        return max(candidates, key=lambda c: c[0])[1]
 
     def check_outcomes(self, name: str, outcomes: object) -> Tensor:
         """Validate a batch of query outcomes ``m x d`` against this model."""
@@ -198,8 +241,8 @@ class RewardGP(SingleTaskGP):
         Without ``refit`` it is BoTorch's cheap conditioning
         (:meth:`~botorch.models.model.Model.condition_on_observations`): the same
         hyperparameters and the same input and rating scaling, an updated posterior.
-        With ``refit`` a fresh model on all ratings, warm-started from these
-        hyperparameters, is fitted again (its scaling follows the new data).
+        With ``refit`` the hyperparameters are fitted again on all ratings (:meth:`refit`:
+        warm and fresh starts; the scaling follows the new data).
 
         Args:
             outcomes: ``m x d`` new outcomes.
@@ -211,8 +254,7 @@ class RewardGP(SingleTaskGP):
         all_outcomes = torch.cat([self._outcomes, outcomes])
         all_ratings = torch.cat([self._ratings, ratings])
         if refit:
-            new = self._rebuild(all_outcomes, all_ratings)
-            return new.fit()
+            return self.refit(all_outcomes, all_ratings)
         self.eval()
         with torch.no_grad():
             self.posterior(outcomes)  # fills the caches that conditioning extends
