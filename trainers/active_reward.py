@@ -4,6 +4,8 @@
     python -m trainers.active_reward acquisition=epd threshold=1.0 seed=3
     python -m trainers.active_reward -m acquisition=pi,ei,ucb seed=0,1,2 hydra/launcher=joblib
     python -m trainers.active_reward run_dir=runs/x resume=true  # continue a stopped run
+    python -m trainers.active_reward rater=web iterations=20     # rate it yourself in a browser
+    python -m trainers.active_reward rater=terminal iterations=20  # ... or at the terminal
 
 Everything of a run goes to ``run_dir``: TensorBoard events (``tensorboard --logdir RUN_DIR``),
 ``summary.json``, ``history.json``, a checkpoint after every iteration, and the oracle run
@@ -13,12 +15,14 @@ Everything of a run goes to ``run_dir``: TensorBoard events (``tensorboard --log
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import torch
 
 from rewardgp.active import ActiveConfig
 from rewardgp.experiment import run_experiment
+from rewardgp.raters.human import HumanRater, RaterClosed
 from trainers._app import hydra_main
 
 
@@ -39,6 +43,12 @@ class ActiveRewardTrainerConfig:
     rater_noise: float | None = None  # None: the task's default (5-10 % of the initial reward spread)
     rater_scale: list[float] | None = None  # e.g. [0, 10]: ratings mapped onto this scale
     rater_rounding: bool = False  # round onto the scale's integers (needs rater_scale)
+    # A person rating (rater=web or rater=terminal) rates on rater_scale, 0 .. 10 by default, in
+    # whole marks with rater_rounding=true. The web rater's server:
+    host: str = "127.0.0.1"  # any other address needs allow_remote=true and then the printed token
+    port: int = 8765  # 0: any free port
+    allow_remote: bool = False
+    token: str | None = None  # None: a random token where one is needed
     # Query selection.
     candidates: str = "current"
     top_k: int = 1
@@ -82,7 +92,27 @@ def make_rater(cfg: ActiveRewardTrainerConfig, task: Any) -> Any:
             rounding=cfg.rater_rounding,
             generator=torch.Generator().manual_seed(1_000_003 + cfg.seed),
         )
-    raise ValueError(f"rater must be one of ('expert',); got {cfg.rater!r}")
+    if cfg.rater in ("web", "terminal"):
+        from rewardgp.raters.human import RatingScale
+
+        scale = RatingScale(
+            *(float(v) for v in (cfg.rater_scale if cfg.rater_scale is not None else (0.0, 10.0))),
+            step=1.0 if cfg.rater_rounding else None,
+        )
+        shown = {
+            "scale": scale,
+            "outcome_names": getattr(task, "outcome_names", None),
+            "render": getattr(task, "render", None),
+            "render_dir": Path(cfg.run_dir) / "renders",
+        }
+        if cfg.rater == "terminal":
+            from rewardgp.raters.terminal import TerminalRater
+
+            return TerminalRater(**shown)
+        from rewardgp.raters.web import WebRater
+
+        return WebRater(**shown, host=cfg.host, port=cfg.port, allow_remote=cfg.allow_remote, token=cfg.token)
+    raise ValueError(f"rater must be one of ('expert', 'web', 'terminal'); got {cfg.rater!r}")
 
 
 def active_config(cfg: ActiveRewardTrainerConfig) -> ActiveConfig:
@@ -107,24 +137,34 @@ def active_config(cfg: ActiveRewardTrainerConfig) -> ActiveConfig:
     )
 
 
-def run(cfg: ActiveRewardTrainerConfig) -> dict[str, Any]:
+def run(cfg: ActiveRewardTrainerConfig) -> dict[str, Any] | None:
     """Build the task, rater and loop from ``cfg``, run them, print a short table."""
     torch.set_num_threads(cfg.threads)
     task = make_task(cfg.task)
     rater = make_rater(cfg, task)
-    summary = run_experiment(
-        task,
-        rater,
-        active_config(cfg),
-        seed=cfg.seed,
-        iterations=cfg.iterations,
-        run_dir=cfg.run_dir,
-        resume=cfg.resume,
-        oracle=cfg.oracle,
-        plot_every=cfg.plot_every,
-        progress=cfg.progress,
-        hparams={"task": cfg.task, "rater": cfg.rater},
-    )
+    human = isinstance(rater, HumanRater)
+    if human:
+        rater.start()
+    try:
+        summary = run_experiment(
+            task,
+            rater,
+            active_config(cfg),
+            seed=cfg.seed,
+            iterations=cfg.iterations,
+            run_dir=cfg.run_dir,
+            resume=cfg.resume,
+            oracle=cfg.oracle,
+            plot_every=cfg.plot_every,
+            progress=cfg.progress and cfg.rater != "terminal",  # a bar would garble the prompts
+            hparams={"task": cfg.task, "rater": cfg.rater},
+        )
+    except RaterClosed as err:
+        print(f"\nStopped: {err}")
+        return None
+    finally:
+        if human:
+            rater.close(linger_s=1.0)
     print(format_summary(summary, cfg.run_dir))
     return summary
 

@@ -193,18 +193,25 @@ class HumanRater(Rater):
     def start(self) -> None:
         """Get ready for questions (the web rater starts its server here)."""
 
-    def close(self) -> None:
-        """Release what :meth:`start` took."""
+    def close(self, *, linger_s: float = 0.0) -> None:
+        """Release what :meth:`start` took (after ``linger_s`` seconds for a page to notice)."""
 
 
 def gif_bytes(frames: np.ndarray, *, frame_ms: int = 40, hold_ms: int = 800) -> bytes:
-    """An animated GIF of ``frames x H x W x 3`` uint8 frames, looping, the last frame held."""
+    """An animated GIF of ``frames x H x W x 3`` uint8 frames, looping, the last frame held.
+
+    All frames share one palette, taken from the first, middle and last frame: a rendered
+    scene has few colours, the colours do not flicker from frame to frame, and encoding is
+    several times faster than a palette per frame.
+    """
     from PIL import Image
 
     frames = np.asarray(frames)
     if frames.ndim != 4 or frames.shape[-1] != 3 or frames.shape[0] < 1 or frames.dtype != np.uint8:
         raise ValueError(f"frames must be a frames x H x W x 3 uint8 array; got {frames.dtype} {frames.shape}")
-    images = [Image.fromarray(f) for f in frames]
+    sample = np.concatenate([frames[0], frames[len(frames) // 2], frames[-1]], axis=0)
+    palette = Image.fromarray(sample).quantize(colors=255, method=Image.Quantize.MEDIANCUT)
+    images = [Image.fromarray(f).quantize(palette=palette, dither=Image.Dither.NONE) for f in frames]
     durations = [frame_ms] * (len(images) - 1) + [hold_ms]
     buffer = io.BytesIO()
     images[0].save(

@@ -519,12 +519,12 @@ class RatingStore:
         checked = []
         scale = self.get_meta("scale")
         for query_id, value in answers:
-            if isinstance(value, bool) or not isinstance(value, int | float):
-                try:
-                    value = float(value)
-                except (TypeError, ValueError) as err:
-                    raise ValueError(f"a rating must be a number; got {value!r} for query {query_id}") from err
-            value = float(value)
+            if isinstance(value, bool | str | bytes):  # text is parsed where it is typed (RatingScale.parse)
+                raise ValueError(f"a rating must be a number; got {value!r} for query {query_id}")
+            try:
+                value = float(value)
+            except (TypeError, ValueError) as err:
+                raise ValueError(f"a rating must be a number; got {value!r} for query {query_id}") from err
             if math.isinf(value):
                 raise ValueError(f"a rating must be finite (or nan: skipped); got {value} for query {query_id}")
             if scale is not None and not math.isnan(value) and not scale[0] <= value <= scale[1]:
@@ -586,8 +586,13 @@ class RatingStore:
         return None if not rows or rows[0][0] is None else _state_from_bytes(rows[0][0])
 
     def training_data(self) -> tuple[Tensor, Tensor]:
-        """``(outcomes n x d, ratings n)``, float64, of every rated (not skipped) rollout, in order."""
-        rated = [r for r in self.ratings() if not math.isnan(r.value)]
+        """``(outcomes n x d, ratings n)``, float64, of every rated (not skipped) rollout.
+
+        In rollout order, the order of the learner's library
+        (:meth:`~rewardgp.acquisition.OutcomeLibrary.rated_data`), so that a reward model
+        trained on them is the learner's to the last bit.
+        """
+        rated = sorted((r for r in self.ratings() if not math.isnan(r.value)), key=lambda r: r.rollout_id)
         if not rated:
             return torch.empty(0, 0, dtype=torch.float64), torch.empty(0, dtype=torch.float64)
         return (
@@ -633,17 +638,14 @@ class RatingStore:
         ids = [int(i) for i in torch.as_tensor(rollout_ids).reshape(-1).tolist()]
         if len(ids) != len(rollouts):
             raise ValueError(f"rollout_ids must have length {len(rollouts)} like rollouts; got {len(ids)}")
-        questions = [
-            self.open_query(rid, iteration=iteration, kind=kind, acquisition_value=acquisition_value, ratio=ratio)
-            for rid in ids
-        ]
-        todo = [j for j, q in enumerate(questions) if q.status == "open"]
+
+        def put(rid: int) -> StoredQuery:
+            return self.open_query(
+                rid, iteration=iteration, kind=kind, acquisition_value=acquisition_value, ratio=ratio
+            )
+
         name = rater_name(rater)
-        if not todo:
-            state = self.rater_state(questions[-1].query_id)
-            if state is not None and hasattr(rater, "load_state_dict"):
-                rater.load_state_dict(state)
-        elif isinstance(rater, HumanRater):
+        if isinstance(rater, HumanRater):
             scale = [rater.scale.low, rater.scale.high]
             known = self.get_meta("scale")
             if known is None:
@@ -653,8 +655,12 @@ class RatingStore:
                     f"{self.path} holds ratings on the scale {known[0]:g} .. {known[1]:g}; "
                     f"the rater asks on {scale[0]:g} .. {scale[1]:g}"
                 )
-            for j in todo:
-                q = questions[j]
+            questions = []
+            for j, rid in enumerate(ids):  # a question is put (opened) only when it is shown
+                q = put(rid)
+                questions.append(q)
+                if q.status != "open":
+                    continue
                 expected, at_most = self.expected_queries()
                 question = Question(
                     query_id=q.query_id,
@@ -669,13 +675,22 @@ class RatingStore:
                 if self.query(q.query_id).status == "open":
                     self.answer(q.query_id, value, rater=name)
         else:
-            values = torch.as_tensor(rater.rate(rollouts[todo])).reshape(-1)
-            if values.shape[0] != len(todo):
-                raise ValueError(f"the rater returned {values.shape[0]} ratings for {len(todo)} rollouts")
-            state = rater.state_dict() if hasattr(rater, "state_dict") else None
-            self.answer_many(
-                [(questions[j].query_id, float(values[k])) for k, j in enumerate(todo)], rater=name, rater_state=state
-            )
+            questions = [put(rid) for rid in ids]
+            todo = [j for j, q in enumerate(questions) if q.status == "open"]
+            if todo:
+                values = torch.as_tensor(rater.rate(rollouts[todo])).reshape(-1)
+                if values.shape[0] != len(todo):
+                    raise ValueError(f"the rater returned {values.shape[0]} ratings for {len(todo)} rollouts")
+                state = rater.state_dict() if hasattr(rater, "state_dict") else None
+                self.answer_many(
+                    [(questions[j].query_id, float(values[k])) for k, j in enumerate(todo)],
+                    rater=name,
+                    rater_state=state,
+                )
+            else:  # all answered before: the rater goes on from its state after them
+                state = self.rater_state(questions[-1].query_id)
+                if state is not None and hasattr(rater, "load_state_dict"):
+                    rater.load_state_dict(state)
         return torch.tensor([self.rating(q.query_id).value for q in questions], dtype=torch.float64)
 
     def verify_library(self, library: Any, *, iteration: int) -> None:

@@ -165,12 +165,18 @@ class WebRater(HumanRater):
         """Start the server in a background thread and print the address (and token)."""
         if self._server is not None:
             return
-        from werkzeug.serving import make_server
+        from werkzeug.serving import WSGIRequestHandler, make_server
+
+        class Quiet(WSGIRequestHandler):  # the page polls several times a second: no line per request
+            def log_request(self, *args: Any, **kwargs: Any) -> None:
+                pass
 
         try:
-            self._server = make_server(self.host, self.port, self._app(), threaded=True)
+            self._server = make_server(self.host, self.port, self._app(), threaded=True, request_handler=Quiet)
         except OSError as err:
-            raise ValueError(f"cannot listen on {self.host}:{self.port} ({err}); pass another port (0: any free one)") from err
+            raise ValueError(
+                f"cannot listen on {self.host}:{self.port} ({err}); pass another port (0: any free one)"
+            ) from err
         self.port = int(self._server.server_port)
         self._thread = threading.Thread(target=self._server.serve_forever, name="web-rater", daemon=True)
         self._thread.start()
@@ -280,7 +286,6 @@ class WebRater(HumanRater):
         """What the page shows now (JSON)."""
         with self._cond:
             current, last, finished = self._open, self._last, self._finished
-            store = self._store
         if finished:
             status = "finished"
         elif current is not None:
@@ -288,7 +293,7 @@ class WebRater(HumanRater):
         else:
             status = "waiting"
         reference = current.question if current is not None else last
-        asked = store.num_queries if store is not None else (reference.number if reference else 0)
+        asked = reference.number if reference is not None else 0
         question = None
         if current is not None:
             q = current.question
