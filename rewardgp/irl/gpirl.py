@@ -48,6 +48,9 @@ from rewardgp.irl.maxent import SoftLikelihood, check_features
 from rewardgp.irl.mdp import TabularMDP
 from rewardgp.optim import OptimizeResult, minimize
 
+LOG_MAX_INVERSE_WIDTH = math.log(1e100)
+LOG_MAX_SIGNAL = 300.0
+
 
 @dataclass(frozen=True)
 class GPIRLConfig:
@@ -159,6 +162,13 @@ class GPIRLKernel(torch.nn.Module):
         self, inducing: Tensor, states: Tensor, *, log_inverse_widths: Tensor, log_signal: Tensor, noise: float
     ) -> tuple[Tensor, Tensor]:
         """``K_uu`` (``m x m``) and ``K_uf`` (``m x S``) with the noise damping (``gpirlkernel.m``)."""
+        # As gpirlkernel.m: lambda <= 1e100 against overflow; and lambda >= 1e-100, where the
+        # reference's exp(log lambda) underflows harmlessly to 0 but GPyTorch's lengthscale
+        # lambda^-1/2 would overflow to inf (and its gradient to nan). Either bound is far
+        # outside any useful value: lambda d^2 <= 1e-100 d^2 is no signal. beta is kept finite
+        # likewise, so that a line search's wild trial point gives a finite, if poor, objective.
+        log_inverse_widths = log_inverse_widths.clamp(-LOG_MAX_INVERSE_WIDTH, LOG_MAX_INVERSE_WIDTH)
+        log_signal = log_signal.clamp(-LOG_MAX_SIGNAL, LOG_MAX_SIGNAL)
         params = {
             "kernel.base_kernel.raw_lengthscale": (-0.5 * log_inverse_widths).view(1, -1),
             "kernel.raw_outputscale": log_signal,
@@ -231,6 +241,8 @@ def gpirl(
         k_uu, k_uf = kernel.matrices(
             x_u, features, log_inverse_widths=log_widths, log_signal=log_signal, noise=config.noise
         )
+        if not bool(torch.isfinite(k_uu).all()):
+            return torch.full((), -math.inf, dtype=u.dtype, device=u.device)
         alpha, half_log_det, k_inv = _safe_inverse(k_uu, u)
         gp = -0.5 * (u * alpha).sum() - half_log_det - 0.5 * (k_inv * k_inv).sum() - 0.5 * m * math.log(2 * math.pi)
         prior = -torch.log1p(log_widths.exp()).sum()

@@ -104,3 +104,17 @@ def test_log_posterior_gradient_matches_finite_differences():
         torch.tensor(math.log(result.signal_variance), dtype=torch.float64, requires_grad=True),
     )
     assert torch.autograd.gradcheck(objective, args, eps=1e-6, atol=1e-4)
+
+
+def test_kernel_stays_finite_for_extreme_ard_weights(generator):
+    # The sparsity prior drives some log lambda_i towards -inf, and line searches try wild
+    # points; the kernel and its gradient must stay finite (the reference clamps lambda).
+    x = torch.randn(5, 3, generator=generator, dtype=torch.float64)
+    log_widths = torch.tensor([-2000.0, 0.3, 900.0], dtype=torch.float64, requires_grad=True)
+    log_signal = torch.tensor(1.0, dtype=torch.float64, requires_grad=True)
+    k_uu, k_uf = (
+        GPIRLKernel(3).double().matrices(x, x, log_inverse_widths=log_widths, log_signal=log_signal, noise=0.01)
+    )
+    assert torch.isfinite(k_uu).all() and torch.isfinite(k_uf).all()
+    (k_uu.sum() + k_uf.sum()).backward()
+    assert torch.isfinite(log_widths.grad).all() and torch.isfinite(log_signal.grad).all()
