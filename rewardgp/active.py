@@ -254,7 +254,7 @@ class ActiveRewardLearner:
         return torch.cat([prior_outcomes, outcomes]), torch.cat([self.reward_model.ratings.to(ratings), ratings])
 
     def _refit(self) -> None:
-        outcomes, ratings = self.library.rated_data()
+        outcomes, ratings = self._training_data()
         if outcomes.shape[0] < 2:
             return
         if self.model is None:
