@@ -111,8 +111,26 @@ def make_rater(cfg: ActiveRewardTrainerConfig, task: Any) -> Any:
             return TerminalRater(**shown)
         from rewardgp.raters.web import WebRater
 
-        return WebRater(**shown, host=cfg.host, port=cfg.port, allow_remote=cfg.allow_remote, token=cfg.token)
+        return WebRater(
+            **shown,
+            legend=marker_legend(task),
+            host=cfg.host,
+            port=cfg.port,
+            allow_remote=cfg.allow_remote,
+            token=cfg.token,
+        )
     raise ValueError(f"rater must be one of ('expert', 'web', 'terminal'); got {cfg.rater!r}")
+
+
+def marker_legend(task: Any) -> list[tuple[str, str]]:
+    """What the coloured markers of a task's rendering mean, for the web rater's page."""
+    from rewardgp.tasks.arm import MARKER_COLOURS
+    from rewardgp.tasks.via_point import ViaPointTask
+
+    if not isinstance(task, ViaPointTask):
+        return []
+    hex_colour = ["#" + "".join(f"{round(255 * c):02x}" for c in rgba[:3]) for rgba in MARKER_COLOURS[:2]]
+    return [(hex_colour[0], "via point (pass it mid-way)"), (hex_colour[1], "goal (end there)")]
 
 
 def active_config(cfg: ActiveRewardTrainerConfig) -> ActiveConfig:

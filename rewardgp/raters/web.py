@@ -25,10 +25,12 @@ from __future__ import annotations
 import hmac
 import ipaddress
 import math
+import re
 import secrets
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
@@ -54,6 +56,7 @@ _CSP = (
     "base-uri 'none'; form-action 'none'; frame-ancestors 'none'"
 )
 _LOOPBACK_NAMES = ("localhost", "127.0.0.1", "[::1]")
+_COLOUR = re.compile(r"^#[0-9a-fA-F]{6}$")
 
 
 def is_loopback(host: str) -> bool:
@@ -91,6 +94,8 @@ class WebRater(HumanRater):
             given. Giving one requires it even on loopback.
         require_token: Require a token on loopback too.
         title: The page's heading.
+        legend: ``(colour, text)`` pairs explaining the animation's markers, e.g.
+            ``[("#d92626", "via point"), ("#26a633", "goal")]``; colours as ``#rrggbb``.
         frames_every: Render every this many steps of the movement.
         poll_ms: How often the page asks for the next question (ms).
         output: Where the address is printed (standard output by default).
@@ -111,6 +116,7 @@ class WebRater(HumanRater):
         token: str | None = None,
         require_token: bool = False,
         title: str = "Rate the robot's movement",
+        legend: Sequence[tuple[str, str]] = (),
         frames_every: int = 2,
         poll_ms: int = 500,
         output: TextIO | None = None,
@@ -138,6 +144,12 @@ class WebRater(HumanRater):
         self.render = render
         self.render_dir = None if render_dir is None else Path(render_dir)
         self.title = str(title)
+        self.legend = []
+        for entry in legend:
+            colour, text = entry
+            if not isinstance(colour, str) or not _COLOUR.match(colour):
+                raise ValueError(f"legend colours must be '#rrggbb'; got {colour!r}")
+            self.legend.append((colour, str(text)))
         self.frames_every = frames_every
         self.poll_ms = int(poll_ms)
         self.output = output
@@ -309,6 +321,7 @@ class WebRater(HumanRater):
         return {
             "status": status,
             "title": self.title,
+            "legend": self.legend,
             "scale": {"low": self.scale.low, "high": self.scale.high, "step": self.scale.step},
             "question": question,
             "asked": asked,

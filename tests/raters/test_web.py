@@ -183,6 +183,8 @@ def test_only_loopback_without_an_explicit_option():
         remote.url  # noqa: B018
     with pytest.raises(ValueError, match="port must be"):
         WebRater(port=70000)
+    with pytest.raises(ValueError, match="legend colours"):
+        WebRater(legend=[("red;background:url(x)", "via point")])
 
 
 def test_the_page_never_turns_text_into_html():
@@ -256,6 +258,7 @@ def test_a_person_rates_a_short_real_run_in_chromium(tmp_path, chromium):
     from selenium.webdriver.support.ui import WebDriverWait
 
     from rewardgp.tasks.via_point import ViaPointTask
+    from trainers.active_reward import marker_legend
 
     driver = chromium
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
@@ -271,6 +274,7 @@ def test_a_person_rates_a_short_real_run_in_chromium(tmp_path, chromium):
     rater = WebRater(
         render=task.render,
         outcome_names=task.outcome_names,
+        legend=marker_legend(task),
         render_dir=tmp_path / "renders",
         port=0,
         poll_ms=150,
@@ -323,6 +327,8 @@ def test_a_person_rates_a_short_real_run_in_chromium(tmp_path, chromium):
         assert (width, height) == (320, 240) and red > 30 and green > 30 and blue > 200, (red, green, blue)
         progress = driver.find_element(By.ID, "progress").text
         assert progress.startswith(f"Questions asked: {k}") and "at most" in progress
+        legend = driver.find_element(By.ID, "legend").text
+        assert "via point (pass it mid-way)" in legend and "goal (end there)" in legend
         driver.save_screenshot(str(ARTIFACTS / f"question_{k}.png"))
         if k == 1:
             store = RatingStore(tmp_path / "ratings.sqlite")  # a second connection, as a reader
@@ -388,3 +394,54 @@ def test_a_person_rates_a_short_real_run_in_chromium(tmp_path, chromium):
     (ARTIFACTS / "round_trips.json").write_text(json.dumps({"seconds": round_trips}))
     if os.environ.get("REWARDGP_KEEP_RUN"):
         shutil.copytree(tmp_path, ARTIFACTS / "run", dirs_exist_ok=True)
+
+
+def test_the_trainer_makes_the_human_raters(tmp_path):
+    from _toy import ToyTask
+
+    from rewardgp.raters.human import RatingScale
+    from rewardgp.raters.terminal import TerminalRater
+    from trainers.active_reward import ActiveRewardTrainerConfig, make_rater
+
+    task = ToyTask()
+    web = make_rater(ActiveRewardTrainerConfig(rater="web", port=0, run_dir=str(tmp_path)), task)
+    assert isinstance(web, WebRater) and web.host == "127.0.0.1" and web.token is None
+    assert web.scale == RatingScale(0.0, 10.0) and web.render_dir == tmp_path / "renders"
+    marks = make_rater(ActiveRewardTrainerConfig(rater="terminal", rater_scale=[1, 5], rater_rounding=True), task)
+    assert isinstance(marks, TerminalRater) and marks.scale == RatingScale(1.0, 5.0, 1.0)
+    with pytest.raises(ValueError, match="allow_remote"):
+        make_rater(ActiveRewardTrainerConfig(rater="web", host="0.0.0.0"), task)
+    remote = make_rater(ActiveRewardTrainerConfig(rater="web", host="0.0.0.0", allow_remote=True), task)
+    assert remote.token is not None
+    with pytest.raises(ValueError, match="rater must be one of"):
+        make_rater(ActiveRewardTrainerConfig(rater="telepathy"), task)
+
+
+def test_a_stale_page_is_told_its_question_is_closed(asking, chromium):
+    """Answered elsewhere (another tab) meanwhile: the page's answer is refused on the page, nothing changes."""
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    rater, store, _, _ = asking
+    rater.poll_ms = 60_000  # the page looks once, then goes stale
+    q = open_question(rater)
+    driver = chromium
+    driver.get(rater.url)
+    wait = WebDriverWait(driver, 20, poll_frequency=0.05)
+    form = driver.find_element(By.ID, "form")
+    wait.until(lambda d: form.get_attribute("data-query-id") == str(q["query_id"]))
+    assert driver.find_element(By.ID, "animation").get_attribute("hidden")  # this task renders nothing
+    assert "o0" in driver.find_element(By.ID, "features").get_attribute("textContent")
+    assert request(rater, "POST", "/api/answer", {"query_id": q["query_id"], "value": 4})[0] == 200  # the other tab
+    before = store.snapshot()
+    value = driver.find_element(By.ID, "value")
+    value.clear()
+    value.send_keys("9")
+    driver.find_element(By.ID, "submit").click()
+    error = driver.find_element(By.ID, "error")
+    wait.until(lambda d: "closed: it was answered already; nothing changed" in error.text)
+    assert store.snapshot() == before and store.rating(q["query_id"]).value == 4.0
+    # ... and it moves on to the question that is open now, keeping the message up.
+    wait.until(lambda d: form.get_attribute("data-query-id") not in ("", str(q["query_id"])))
+    assert "closed" in error.text
+    driver.save_screenshot(str(ARTIFACTS / "stale_page.png"))

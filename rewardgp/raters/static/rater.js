@@ -9,6 +9,7 @@
   const submit = $("submit"), skip = $("skip"), img = $("animation");
   let shown = null;      // query_id on display
   let sending = false;
+  let keepError = false; // a refused answer's message stays up when the page moves on
   let pollMs = 500;
 
   function headers(extra) {
@@ -42,6 +43,19 @@
       (scale.step === null ? "" : ", steps of " + scale.step) + ")";
   }
 
+  function showLegend(legend) {
+    const box = $("legend");
+    box.replaceChildren();
+    for (const [colour, text] of legend) {
+      const dot = document.createElement("span");
+      dot.className = "dot";
+      dot.style.background = colour; // checked as #rrggbb by the server
+      const label = document.createElement("span");
+      label.textContent = text;
+      box.append(dot, label);
+    }
+  }
+
   function showQuestion(s) {
     const q = s.question;
     shown = q.query_id;
@@ -50,10 +64,15 @@
     if (q.media) {
       img.src = withToken(q.media);
       img.hidden = false;
-    } else {
+    } else { // a task without a renderer: its outcome features are all there is to see
       img.hidden = true;
       img.removeAttribute("src");
+      $("waiting").hidden = false;
+      $("waiting").textContent = "No animation for this task: rate it by its outcome features below.";
+      $("details").open = true;
     }
+    showLegend(s.legend || []);
+    $("legend").hidden = !q.media || !(s.legend || []).length;
     const mid = (s.scale.low + s.scale.high) / 2;
     const start = s.scale.step === null ? mid : s.scale.low + Math.round((mid - s.scale.low) / s.scale.step) * s.scale.step;
     slider.value = start;
@@ -67,7 +86,8 @@
       row.insertCell().textContent = name;
       row.insertCell().textContent = value;
     }
-    $("error").textContent = "";
+    if (!keepError) $("error").textContent = "";
+    keepError = false;
     setEnabled(true);
     input.focus();
   }
@@ -77,13 +97,15 @@
     form.dataset.queryId = "";
     setEnabled(false);
     img.hidden = true;
+    $("legend").hidden = true;
     $("waiting").hidden = false;
     $("waiting").textContent = s.status === "finished"
       ? "The run is finished. Thank you!"
       : "Waiting for the learner's next question…";
   }
 
-  async function poll() {
+  // Fetch the learner's state once and show it; true when the run is over.
+  async function refresh() {
     try {
       const r = await fetch("/api/state", { headers: headers(), cache: "no-store" });
       const s = await r.json();
@@ -98,11 +120,15 @@
       } else if (!sending) {
         showWaiting(s);
       }
-      if (s.status === "finished") return;
+      return s.status === "finished";
     } catch (err) {
       $("progress").textContent = "Cannot reach the learner (" + err.message + "); retrying…";
+      return false;
     }
-    window.setTimeout(poll, pollMs);
+  }
+
+  async function poll() {
+    if (!(await refresh())) window.setTimeout(poll, pollMs);
   }
 
   async function send(body) {
@@ -123,6 +149,10 @@
       } else {
         $("status").textContent = "";
         $("error").textContent = reply.error || ("refused (" + r.status + ")");
+        if (r.status === 409) { // the question on display is no longer open: show what is
+          keepError = true;
+          shown = null;
+        }
       }
     } catch (err) {
       $("status").textContent = "";
@@ -130,6 +160,7 @@
     } finally {
       sending = false;
     }
+    if (keepError) refresh();
   }
 
   slider.addEventListener("input", () => { input.value = slider.value; });
