@@ -233,9 +233,12 @@ class GraspTask(EpisodicTask):
     See the module docstring for the scene, the parameters and the outcome features.
 
     Initial policy: no offset, yaw 0 whatever the object's yaw, a grasp high on the object
-    (:attr:`initial_height_fraction` of its height, so the pads catch only its upper part)
-    and a weak closing force (3 N); exploration of 1.5 cm in the offsets and the height,
-    0.3 rad in yaw and 1.5 N in force.
+    (the pads' centre at :attr:`initial_height_fraction` of its top, so they catch only its
+    upper edge) and a closing force too weak to hold any of the objects through the shake
+    (1 N); its mean grasp scores 0 on every object. Exploration: 1.5 cm in the offsets and the
+    height, 0.3 rad in yaw and 1.5 N in force, so that a few of the first rollouts hold the
+    object (10-20 % on the medium objects). A learner has to move the mean (lower, firmer,
+    turned with the object); shrinking the exploration alone gains nothing.
 
     Context features: ``phi(s) = (1, s_yaw / yaw_range)``. The approach offset is relative
     to the object's position, and the table is the same everywhere, so the object's position
@@ -272,7 +275,7 @@ class GraspTask(EpisodicTask):
         max_force: float = 15.0,
         record_every: int = 2,
         threads: int = 1,
-        initial_height_fraction: float = 0.8,
+        initial_height_fraction: float = 0.9,
         dtype: torch.dtype = torch.float64,
         device: torch.device | str | None = None,
     ):
@@ -439,7 +442,7 @@ class GraspTask(EpisodicTask):
         """``(W0, Sigma0)``: ``5 x 2`` mean weights and a diagonal ``5 x 5`` covariance (class docstring)."""
         W0 = torch.zeros(self.parameter_dim, 2, dtype=self.dtype, device=self.device)
         W0[3, 0] = self.initial_height_fraction * self.object.top
-        W0[4, 0] = 3.0
+        W0[4, 0] = 1.0
         std = torch.tensor([0.015, 0.015, 0.3, 0.015, 1.5], dtype=self.dtype, device=self.device)
         return W0, torch.diag(std**2)
 
