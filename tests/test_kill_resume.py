@@ -142,6 +142,9 @@ def test_sigkill_at_random_moments_loses_nothing_and_asks_nothing_twice(tmp_path
             finished = True
             break
         proc.send_signal(signal.SIGKILL)
+        if proc.wait(timeout=60) == 0:  # it finished just before the signal
+            finished = True
+            break
         after_kill(proc)
     # 3. Resume to the end.
     if not finished:
