@@ -20,6 +20,7 @@ from tqdm.auto import tqdm
 
 from rewardgp.active import ActiveConfig, ActiveRewardLearner, IterationStats
 from rewardgp.logging import RunLogger, atomic_save, load_checkpoint, write_json
+from rewardgp.models import RewardGP
 from rewardgp.raters.store import RatingStore
 from rewardgp.tasks.base import EpisodicTask
 
@@ -125,6 +126,7 @@ def run_experiment(
     hparams: dict[str, Any] | None = None,
     on_iteration: Callable[[ActiveRewardLearner, IterationStats], None] | None = None,
     store: RatingStore | None = None,
+    reward_model: RewardGP | None = None,
 ) -> dict[str, Any]:
     """A full run: the learner, the oracle with the same seed, ``summary.json``.
 
@@ -145,6 +147,8 @@ def run_experiment(
             and closed at the end. Every rollout, question and answer goes there before the
             learner uses it, so that a run killed at any moment resumes (``resume=True``)
             without losing a rating or asking a question twice.
+        reward_model: A fitted reward model the learner starts from (reward transfer; see
+            :class:`~rewardgp.active.ActiveRewardLearner`); the oracle does not use it.
 
     Returns:
         The summary written to ``run_dir/summary.json``.
@@ -158,7 +162,7 @@ def run_experiment(
     try:
         if resume or store.is_empty():
             store.bind_run(config=asdict(config), seed=seed, iterations=iterations)
-        learner = ActiveRewardLearner(task, rater, config, seed=seed, store=store)
+        learner = ActiveRewardLearner(task, rater, config, seed=seed, store=store, reward_model=reward_model)
         result = run_learner(
             learner,
             iterations=iterations,

@@ -6,10 +6,16 @@
     python -m trainers.active_reward run_dir=runs/x resume=true  # continue a stopped run
     python -m trainers.active_reward rater=web iterations=20     # rate it yourself in a browser
     python -m trainers.active_reward rater=terminal iterations=20  # ... or at the terminal
+    python -m trainers.active_reward task=grasp object=box_medium rater_scale=[0,10] iterations=30 run_dir=runs/box
+    python -m trainers.active_reward task=grasp object=cylinder_medium reward_model=runs/box/reward_model.pt \
+        max_queries_per_iteration=0 run_dir=runs/cylinder   # reward transfer, no new ratings
+    python -m trainers.active_reward task=pendulum rater_scale=[0,10] iterations=80
 
 Everything of a run goes to ``run_dir``: TensorBoard events (``tensorboard --logdir RUN_DIR``),
-``summary.json``, ``history.json``, a checkpoint after every iteration, and the oracle run
-(REPS on the true reward, same seed) under ``RUN_DIR/oracle``.
+``summary.json``, ``history.json``, a checkpoint after every iteration, the learner's reward
+model as it stands (``reward_model.pt``, :func:`rewardgp.models.io.save_reward_model`; the
+``reward_model`` option of another run starts from it), and the oracle run (REPS on the true
+reward, same seed) under ``RUN_DIR/oracle``.
 """
 
 from __future__ import annotations
@@ -30,7 +36,9 @@ from trainers._app import hydra_main
 class ActiveRewardTrainerConfig:
     """The trainer's configuration; every field is a ``key=value`` override."""
 
-    task: str = "via_point"
+    task: str = "via_point"  # via_point, grasp or pendulum
+    object: str = "box_medium"  # task=grasp: the object (rewardgp.tasks.grasp.OBJECTS)
+    reward_model: str | None = None  # a saved reward model (reward_model.pt of a run) to start from
     acquisition: str = "ucb"
     threshold: float = 1.5
     seed: int = 0
@@ -71,13 +79,21 @@ class ActiveRewardTrainerConfig:
     threads: int = 1
 
 
-def make_task(name: str) -> Any:
-    """The task by name."""
+def make_task(name: str, *, object: str = "box_medium") -> Any:
+    """The task by name; ``object`` is the grasp task's object."""
     if name == "via_point":
         from rewardgp.tasks.via_point import ViaPointTask
 
         return ViaPointTask()
-    raise ValueError(f"task must be one of ('via_point',); got {name!r}")
+    if name == "grasp":
+        from rewardgp.tasks.grasp import GraspTask
+
+        return GraspTask(object)
+    if name == "pendulum":
+        from rewardgp.tasks.pendulum import PendulumTask
+
+        return PendulumTask()
+    raise ValueError(f"task must be one of ('via_point', 'grasp', 'pendulum'); got {name!r}")
 
 
 def make_rater(cfg: ActiveRewardTrainerConfig, task: Any) -> Any:
@@ -158,7 +174,12 @@ def active_config(cfg: ActiveRewardTrainerConfig) -> ActiveConfig:
 def run(cfg: ActiveRewardTrainerConfig) -> dict[str, Any] | None:
     """Build the task, rater and loop from ``cfg``, run them, print a short table."""
     torch.set_num_threads(cfg.threads)
-    task = make_task(cfg.task)
+    task = make_task(cfg.task, object=cfg.object)
+    reward_model = None
+    if cfg.reward_model is not None:
+        from rewardgp.models.io import load_reward_model
+
+        reward_model = load_reward_model(cfg.reward_model)
     rater = make_rater(cfg, task)
     human = isinstance(rater, HumanRater)
     if human:
@@ -176,6 +197,8 @@ def run(cfg: ActiveRewardTrainerConfig) -> dict[str, Any] | None:
             plot_every=cfg.plot_every,
             progress=cfg.progress and cfg.rater != "terminal",  # a bar would garble the prompts
             hparams={"task": cfg.task, "rater": cfg.rater},
+            on_iteration=save_reward_model_of(Path(cfg.run_dir)),
+            reward_model=reward_model,
         )
     except RaterClosed as err:
         print(f"\nStopped: {err}")
@@ -185,6 +208,18 @@ def run(cfg: ActiveRewardTrainerConfig) -> dict[str, Any] | None:
             rater.close(linger_s=1.0)
     print(format_summary(summary, cfg.run_dir))
     return summary
+
+
+def save_reward_model_of(run_dir: Path) -> Any:
+    """A callback writing the learner's reward model to ``run_dir/reward_model.pt`` after each iteration."""
+
+    def save(learner: Any, stats: Any) -> None:
+        if learner.model is not None:
+            from rewardgp.models.io import save_reward_model
+
+            save_reward_model(learner.model, run_dir / "reward_model.pt")
+
+    return save
 
 
 def format_summary(summary: dict[str, Any], run_dir: str) -> str:
