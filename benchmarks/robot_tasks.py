@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import math
 import statistics
 import time
 from dataclasses import asdict, replace
@@ -178,7 +177,7 @@ def section_timing(args) -> None:
             row[n] = 1000 * t / n
         two = GraspTask(name.split(":")[1], threads=2) if name.startswith("grasp") else PendulumTask(threads=2)
         c, p = sample(two, 100)
-        t, _ = median_time(lambda c=c, p=p: two.execute(c, p), repeats=5)
+        t, _ = median_time(lambda c=c, p=p, two=two: two.execute(c, p), repeats=5)
         row["100x2"] = 1000 * t / 100
         payload["ms_per_rollout"][name] = row
         lines.append(
