@@ -151,7 +151,11 @@ class RewardGP(SingleTaskGP):
         Keyword arguments go to :func:`botorch.fit.fit_gpytorch_mll`.
         """
         mll = ExactMarginalLogLikelihood(self.likelihood, self)
-        fit_gpytorch_mll(mll, **kwargs)
+        # BoTorch retries a failed fit from random starts drawn from the global generator;
+        # a fixed private stream keeps the fit a function of the data alone.
+        with torch.random.fork_rng():
+            torch.manual_seed(0)
+            fit_gpytorch_mll(mll, **kwargs)
         self.eval()
         return self
 
