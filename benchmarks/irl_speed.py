@@ -16,7 +16,8 @@ imitation is never a dependency of rewardgp: it lives in its own environment, ma
     .venv-bench/bin/pip install torch==2.13.0 imitation==1.0.1 seals==0.2.1
 
 and is run from there in a subprocess (``--peer-python``); peak memory is each process's peak
-resident set (``ru_maxrss``) minus its resident set after imports.
+resident set (``VmHWM``) minus its resident set after imports (Linux ``/proc/self/status``);
+for imitation it includes building seals' dense array.
 
 Usage: ``python -m benchmarks.irl_speed [--sizes 1024 4096 16384 65536] [--repeats 3]``
 """
@@ -41,13 +42,17 @@ PEER_LIMIT = 4096  # largest size at which imitation's dense layout is run here 
 
 # Run under .venv-bench: build seals' MDP, save it sparsely, time imitation on it.
 PEER = r"""
-import json, resource, statistics, sys, time
+import json, statistics, sys, time
 import numpy as np
 from seals.diagnostics.random_trans import RandomTransitionEnv
 from imitation.algorithms.mce_irl import mce_occupancy_measures, mce_partition_fh
 
 states, horizon, repeats, path, run_peer = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), sys.argv[4], sys.argv[5] == "1"
-base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+def status(key):
+    for line in open("/proc/self/status"):
+        if line.startswith(key + ":"):
+            return int(line.split()[1])
+base = status("VmRSS")
 env = RandomTransitionEnv(n_states=states, n_actions=5, branch_factor=5, horizon=horizon, random_obs=False,
                           generator_seed=0)
 T = env.transition_matrix
@@ -66,13 +71,13 @@ if run_peer:
         one()
         times.append(time.perf_counter() - start)
     out.update(seconds=statistics.median(times), times=times, visits=float(Dcum.sum()))
-out["peak_mb"] = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base) / 1024
+out["peak_mb"] = (status("VmHWM") - base) / 1024
 print(json.dumps(out))
 """
 
 # Run under this interpreter, one size per process, so that peak memory is that size's alone.
 OURS = r"""
-import json, resource, sys, time
+import json, sys, time
 import numpy as np
 import torch
 torch.set_num_threads(1)
@@ -82,7 +87,11 @@ from rewardgp.irl.soft_vi import (soft_value_iteration, soft_value_iteration_fin
                                   state_visitation_finite)
 
 states, horizon, repeats, path = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
-base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+def status(key):
+    for line in open("/proc/self/status"):
+        if line.startswith(key + ":"):
+            return int(line.split()[1])
+base = status("VmRSS")
 if path != "-":
     z = np.load(path)
     width = int(np.bincount(z["s"] * 5 + z["a"], minlength=states * 5).max())
@@ -132,7 +141,7 @@ csr_bytes = csr.values().element_size() * nnz + csr.col_indices().element_size()
 print(json.dumps({"seconds": seconds, "times": times, "visits": visits, "tol_seconds": tol_seconds,
                   "tol_iterations": info["iterations"], "sweep_seconds": sweep_seconds, "nnz": nnz,
                   "csr_bytes": csr_bytes,
-                  "peak_mb": (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base) / 1024}))
+                  "peak_mb": (status("VmHWM") - base) / 1024}))
 """
 
 GPIRL_FIT = r"""
