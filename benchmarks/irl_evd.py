@@ -10,7 +10,7 @@ MaxEnt's stays high, in training and in transfer, because the true reward is not
 the features.
 
 Usage: ``python -m benchmarks.irl_evd [--env objectworld] [--counts 4 8 16 32 64 128]
-[--seeds 8] [--size 32]``. Results go to ``benchmarks/results/irl_evd_<env>.{json,txt,png}``;
+[--seeds 8] [--size 32] [--report-only]``. Results go to ``benchmarks/results/irl_evd_<env>.{json,txt,png}``;
 points already in the JSON are kept (``--fresh`` to start over), so a stopped run resumes.
 """
 
@@ -116,6 +116,7 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=8)
     parser.add_argument("--small-seeds", type=int, default=None, help="seeds for the two smallest counts")
     parser.add_argument("--fresh", action="store_true")
+    parser.add_argument("--report-only", action="store_true", help="tabulate and plot the JSON, fit nothing")
     args = parser.parse_args()
     set_threads(1)
     counts = args.counts or ([4, 8, 16, 32, 64, 128] if args.env == "objectworld" else [2, 4, 8, 16, 32, 64])
@@ -129,7 +130,10 @@ def main() -> None:
     if args.fresh and json_path.exists():
         json_path.unlink()
     print(f"EVD vs demonstrations on {args.env} (size {args.size}), seeds per count {seeds}")
-    points = run_points(args.env, args.size, counts, seeds, json_path)
+    if args.report_only:
+        points = json.loads(json_path.read_text())
+    else:
+        points = run_points(args.env, args.size, counts, seeds, json_path)
     lines = table(points, counts)
     text = "\n".join(
         [f"EVD (mean +- standard error over seeds) on {args.env}, size {args.size}; fit seconds are medians", *lines]
