@@ -208,6 +208,8 @@ def section_timing(args) -> None:
     # Stability: wide random grasps (3x the initial exploration) must not blow up.
     lines.append("")
     lines.append("Stability: 1000 grasps at 3x the initial exploration per object: object height and speed extremes")
+    lines.append("(below rest: a box tipped over, or an object pressed into the table by the pads from above, which")
+    lines.append(" MuJoCo's soft contacts let a light object do by up to about 1 cm under the base's 20 N force limit)")
     payload["stability"] = {}
     for name in OBJECTS:
         task = GraspTask(name)
@@ -218,7 +220,8 @@ def section_timing(args) -> None:
         finite = bool(np.isfinite(qpos).all())
         payload["stability"][name] = {"z_min": float(z.min()), "z_max": float(z.max()), "speed": float(speed)}
         lines.append(
-            f"{name:16} finite {finite}  object z in [{z.min():+.3f}, {z.max():.3f}] m  top speed {speed:.2f} m/s"
+            f"{name:16} finite {finite}  object centre z in [{z.min():.3f}, {z.max():.3f}] m (at rest "
+            f"{task.object.height:.3f})  top speed {speed:.2f} m/s"
         )
 
     # What a learner starts from, and the expert's noise.
