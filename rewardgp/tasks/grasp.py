@@ -368,9 +368,12 @@ class GraspTask(EpisodicTask):
     <quality shadowsize="0"/>
     <headlight ambient="0.35 0.35 0.35" diffuse="0.5 0.5 0.5" specular="0.05 0.05 0.05"/>
   </visual>
+  <asset>
+    <texture name="sky" type="skybox" builtin="gradient" rgb1="0.93 0.94 0.97" rgb2="0.62 0.66 0.74" width="32" height="32"/>
+  </asset>
   <worldbody>
     <light name="sun" pos="0 -0.3 1.2" dir="0 0.25 -1" directional="true" castshadow="false" diffuse="0.5 0.5 0.5"/>
-    <camera name="front" pos="0.0 -0.55 0.32" xyaxes="1 0 0 0 0.5 0.866" fovy="45"/>
+    <camera name="front" pos="0.0 -0.4 0.25" xyaxes="1 0 0 0 0.342 0.940" fovy="45"/>
     <geom name="table" type="plane" size="0.35 0.35 0.02" friction="0.5 0.005 0.0001" rgba="0.62 0.5 0.38 1"/>
     <body name="object" pos="0 0 {self.object.height!r}">
       <freejoint name="object"/>
