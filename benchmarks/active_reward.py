@@ -32,6 +32,7 @@ import torch
 from benchmarks._common import set_threads
 from rewardgp.active import ActiveConfig, ActiveRewardLearner
 from rewardgp.experiment import ratings_to_close, run_learner
+from rewardgp.policy import LinearGaussianPolicy
 
 RESULTS = Path(__file__).parent / "results"
 RUNS = Path("runs/benchmarks/active_reward")
@@ -49,8 +50,13 @@ def make_rater(task, seed: int, noise: float | None):
     return ProgrammedExpert(task, noise_std=noise, generator=torch.Generator().manual_seed(1_000_003 + seed))
 
 
-def one_run(name: str, config: ActiveConfig, seed: int, iterations: int, noise: float | None = None) -> dict[str, Any]:
-    """One learner run (its own process when parallel); returns its history."""
+def one_run(
+    name: str, config: ActiveConfig, seed: int, iterations: int, noise: float | None = None, label: str | None = None
+) -> dict[str, Any]:
+    """One learner run (its own process when parallel); returns its history.
+
+    ``name`` names the run directory (a resumable cache), ``label`` the table row.
+    """
     set_threads(1)
     task = make_task()
     rater = None if config.acquisition == "oracle" else make_rater(task, seed, noise)
@@ -58,9 +64,15 @@ def one_run(name: str, config: ActiveConfig, seed: int, iterations: int, noise: 
     run_dir = RUNS / name / f"seed{seed}"
     start = time.perf_counter()
     result = run_learner(learner, iterations=iterations, run_dir=run_dir, resume=True, tag=name, progress=False)
+    p = learner.policy
+    mean_only = LinearGaussianPolicy(
+        weights=p.weights, covariance=1e-12 * torch.eye(p.parameter_dim, dtype=p.weights.dtype)
+    )
     return {
-        "name": name,
+        "name": label or name,
+        "run": name,
         "seed": seed,
+        "final_mean_policy": learner.evaluate(mean_only),
         "config": asdict(config),
         "noise": noise,
         "initial": result["initial_true_return"],
@@ -161,9 +173,9 @@ def plot_curves(rows: list[dict[str, Any]], oracle: dict[int, dict[str, Any]], p
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    names = sorted({r["name"].split("-")[0] for r in rows})
+    names = list(dict.fromkeys(r["name"] for r in rows))
     for name in names:
-        runs = [r for r in rows if r["name"].split("-")[0] == name]
+        runs = [r for r in rows if r["name"] == name]
         t = torch.tensor([[h["true_return"] for h in r["history"]] for r in runs])
         q = torch.tensor([[h["queries"] for h in r["history"]] for r in runs], dtype=torch.float64)
         axes[0].plot(t.mean(0), label=name)
@@ -184,16 +196,19 @@ def section_remedies(args, base: ActiveConfig) -> None:
 
     set_threads(1)
     task = make_task()
+    plain = {"covariance": "full", "entropy_bound": None, "reuse": 1, "shrinkage": 0.0}
     variants = {
-        "plain full covariance": {},
-        "diagonal covariance": {"covariance": "diagonal"},
-        "shrinkage 0.5": {"shrinkage": 0.5},
-        "shrinkage 0.8": {"shrinkage": 0.8},
-        "entropy bound 0.5": {"entropy_bound": 0.5},
-        "entropy bound 1.0": {"entropy_bound": 1.0},
-        "reuse 3 iterations": {"reuse": 3},
-        "reuse 3 + shrinkage 0.5": {"reuse": 3, "shrinkage": 0.5},
-        "diagonal + entropy bound 1.0": {"covariance": "diagonal", "entropy_bound": 1.0},
+        "plain full covariance": plain,
+        "shrinkage 0.5": {**plain, "shrinkage": 0.5},
+        "shrinkage 0.8": {**plain, "shrinkage": 0.8},
+        "diagonal covariance": {**plain, "covariance": "diagonal"},
+        "entropy bound 1.0 (full)": {**plain, "entropy_bound": 1.0},
+        "reuse 3": {**plain, "reuse": 3},
+        "reuse 5 + shrinkage 0.5": {**plain, "reuse": 5, "shrinkage": 0.5},
+        "diagonal + entropy bound 1.0": {**plain, "covariance": "diagonal", "entropy_bound": 1.0},
+        "diagonal + bound 1.0 + reuse 5": {**plain, "covariance": "diagonal", "entropy_bound": 1.0, "reuse": 5},
+        "diagonal + bound 0.5 + reuse 5": {**plain, "covariance": "diagonal", "entropy_bound": 0.5, "reuse": 5},
+        "diagonal + bound 0.3 + reuse 5": {**plain, "covariance": "diagonal", "entropy_bound": 0.3, "reuse": 5},
     }
     seeds = list(range(args.seeds))
     jobs = []
@@ -201,23 +216,37 @@ def section_remedies(args, base: ActiveConfig) -> None:
         cfg = replace(base, acquisition="oracle", **change)
         jobs += [(label, cfg, s, args.iterations) for s in seeds]
     rows = run_all(jobs, args.workers)
+    # The direct optimum of the policy mean, evaluated like the learners (same fresh contexts,
+    # deterministic mean policy).
     W0, _ = task.initial_policy()
     contexts = task.sample_contexts(200, generator=torch.Generator().manual_seed(77))
-    opt = optimise_policy_mean(task, contexts, W0=W0)
-    best = float(opt.mean_return) if hasattr(opt, "mean_return") else float(opt)
+    opt = optimise_policy_mean(task, contexts, W0=W0, restarts=2, generator=torch.Generator().manual_seed(0))
+    optimum = LinearGaussianPolicy(weights=opt.weights, covariance=1e-12 * torch.eye(W0.shape[0], dtype=W0.dtype))
+    best = statistics.fmean(
+        ActiveRewardLearner(task, None, replace(base, acquisition="oracle"), seed=s).evaluate(optimum) for s in seeds
+    )
     initial = statistics.fmean(r["initial"] for r in rows)
     lines = [
         f"REPS on the true reward, {args.iterations} iterations x {base.rollouts_per_iteration} rollouts, {len(seeds)} seeds",
-        f"policy class's direct optimum (L-BFGS on the policy mean over 200 contexts): {best:.4f}; initial policy: {initial:.4f}",
-        f"{'remedy':34} {'final true return':>20} {'gap to optimum closed':>22} {'rel. to optimum':>16}",
+        f"policy class's direct optimum (L-BFGS on the policy mean, 200 training contexts, evaluated on the learners' "
+        f"fresh contexts): {best:.4f}; initial policy: {initial:.4f}",
+        "gap = (optimum - final) / (optimum - initial): the share of the initial gap left; target <= 0.05",
+        f"{'remedy':34} {'final true return':>20} {'gap left':>9} {'mean policy':>12} {'gap left':>9}",
     ]
     payload = {"optimum": best, "initial": initial, "variants": {}}
     for label in variants:
-        finals = [r["final"] for r in rows if r["name"] == label]
-        m, se = mean_se(finals)
-        closed = (m - initial) / (best - initial)
-        lines.append(f"{label:34} {m:>11.4f} ± {se:<6.4f} {closed:>22.3f} {abs(m - best) / abs(best):>16.3f}")
-        payload["variants"][label] = {"final_mean": m, "final_se": se, "gap_closed": closed, "finals": finals}
+        runs = [r for r in rows if r["name"] == label]
+        m, se = mean_se([r["final"] for r in runs])
+        mm, _ = mean_se([r["final_mean_policy"] for r in runs])
+        left, left_mean = (best - m) / (best - initial), (best - mm) / (best - initial)
+        lines.append(f"{label:34} {m:>11.4f} ± {se:<6.4f} {left:>9.3f} {mm:>12.4f} {left_mean:>9.3f}")
+        payload["variants"][label] = {
+            "final_mean": m,
+            "final_se": se,
+            "gap_left": left,
+            "mean_policy": mm,
+            "runs": runs,
+        }
     save("remedies", "\n".join(lines), payload)
 
 
@@ -230,10 +259,9 @@ def section_table(
     for label, change in variants.items():
         cfg = replace(base, **change)
         n = None if noise is None else noise[label]
-        jobs += [(_tag(label, cfg) + ("" if n is None else f"-n{n}"), cfg, s, args.iterations, n) for s in seeds]
+        run = _tag(label, cfg) + ("" if n is None else f"-n{n}")
+        jobs += [(run, cfg, s, args.iterations, n, label) for s in seeds]
     rows = run_all(jobs, args.workers)
-    for row in rows:
-        row["name"] = row["name"].split("-")[0]
     table = summarise(rows, oracle)
     o_final = mean_se([o["final"] for o in oracle.values()])
     init = statistics.fmean(r["initial"] for r in rows)

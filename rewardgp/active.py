@@ -63,6 +63,8 @@ class ActiveConfig:
         shrinkage: Covariance learning rate complement (0: plain weighted ML).
         entropy_bound: Largest entropy loss per update (nats), or ``None``.
         ard: One GP lengthscale per outcome dimension.
+        refit_limit: Above this many ratings the GP keeps its hyperparameters and is only
+            conditioned on the new ratings (the ``all`` baseline rates thousands of rollouts).
         eval_rollouts: Fresh rollouts per evaluation of the true return.
     """
 
@@ -81,6 +83,7 @@ class ActiveConfig:
     shrinkage: float = 0.0
     entropy_bound: float | None = 0.5
     ard: bool = False
+    refit_limit: int = 500
     eval_rollouts: int = 100
 
     def __post_init__(self) -> None:
@@ -262,7 +265,11 @@ class ActiveRewardLearner:
             return
         # The model is a function of (ratings, previous hyperparameters), so a resumed run
         # rebuilds exactly the same one.
-        self.model = self.model.refit(outcomes, ratings)
+        if outcomes.shape[0] > self.config.refit_limit:
+            self.model = self.model.with_data(outcomes, ratings)
+            self.model.eval()
+        else:
+            self.model = self.model.refit(outcomes, ratings)
 
     def _acquisition(self, candidates: Tensor, weights_fn: Any) -> AcquisitionFunction:
         name = self.config.acquisition
@@ -451,7 +458,7 @@ class ActiveRewardLearner:
             if self.reward_model is None:
                 self.model = RewardGP(outcomes, ratings, ard=self.config.ard)
             else:
-                self.model = self.reward_model._new_like(outcomes, ratings)
+                self.model = self.reward_model.new_like(outcomes, ratings)
             self.model.load_state_dict(state["model"])
             self.model.eval()
         if self.hedge is not None and state["hedge"] is not None:

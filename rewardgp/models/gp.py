@@ -176,10 +176,10 @@ class RewardGP(SingleTaskGP):
         marginal likelihood wins. Warm starts alone can stay for good in a poor optimum found
         on the first few ratings (an interpolating, noise-free fit, say).
         """
-        warm = self._rebuild(outcomes, ratings)
+        warm = self.with_data(outcomes, ratings)
         starts = [warm]
         if self._config.get("covar_module") is None and not hasattr(self, "feature_extractor"):
-            starts.append(self._new_like(outcomes, ratings))  # the default kernel, fresh
+            starts.append(self.new_like(outcomes, ratings))  # the default kernel, fresh
         candidates = []
         for model in starts:
             try:
@@ -266,15 +266,20 @@ class RewardGP(SingleTaskGP):
         new._outcomes, new._ratings = all_outcomes, all_ratings
         return new
 
-    def _rebuild(self, outcomes: Tensor, ratings: Tensor) -> RewardGP:
-        """A new model of the same configuration on other data, with these hyperparameters."""
-        new = self._new_like(outcomes, ratings)
+    def with_data(self, outcomes: Tensor, ratings: Tensor) -> RewardGP:
+        """A new model of this configuration on other data, with these hyperparameters (no fit).
+
+        The input and rating scaling follow the new data.
+        """
+        new = self.new_like(outcomes, ratings)
         hyper = {
             k: v for k, v in self.state_dict().items() if not k.startswith(("input_transform.", "outcome_transform."))
         }
         new.load_state_dict(hyper, strict=False)
         return new
 
-    def _new_like(self, outcomes: Tensor, ratings: Tensor) -> RewardGP:
+    def new_like(self, outcomes: Tensor, ratings: Tensor) -> RewardGP:
+        """A new, unfitted model of this configuration on other data (the default kernel
+        starts from its initial values; a given kernel or network is copied as it is)."""
         config = {k: copy.deepcopy(v) if isinstance(v, torch.nn.Module) else v for k, v in self._config.items()}
         return type(self)(outcomes, ratings, **config)
