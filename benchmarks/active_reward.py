@@ -63,7 +63,23 @@ def one_run(
     learner = ActiveRewardLearner(task, rater, config, seed=seed)
     run_dir = RUNS / name / f"seed{seed}"
     start = time.perf_counter()
-    result = run_learner(learner, iterations=iterations, run_dir=run_dir, resume=True, tag=name, progress=False)
+    try:
+        result = run_learner(learner, iterations=iterations, run_dir=run_dir, resume=True, tag=name, progress=False)
+    except (RuntimeError, ValueError) as err:  # a diverging variant is a result, not a crash
+        return {
+            "name": label or name,
+            "run": name,
+            "seed": seed,
+            "config": asdict(config),
+            "noise": noise,
+            "error": f"{type(err).__name__}: {err}"[:200],
+            "initial": learner.evaluate(),
+            "history": [],
+            "final": math.nan,
+            "final_mean_policy": math.nan,
+            "queries": learner.num_queries,
+            "seconds": time.perf_counter() - start,
+        }
     p = learner.policy
     mean_only = LinearGaussianPolicy(
         weights=p.weights, covariance=1e-12 * torch.eye(p.parameter_dim, dtype=p.weights.dtype)
@@ -175,7 +191,9 @@ def plot_curves(rows: list[dict[str, Any]], oracle: dict[int, dict[str, Any]], p
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     names = list(dict.fromkeys(r["name"] for r in rows))
     for name in names:
-        runs = [r for r in rows if r["name"] == name]
+        runs = [r for r in rows if r["name"] == name and r["history"]]
+        if not runs:
+            continue
         t = torch.tensor([[h["true_return"] for h in r["history"]] for r in runs])
         q = torch.tensor([[h["queries"] for h in r["history"]] for r in runs], dtype=torch.float64)
         axes[0].plot(t.mean(0), label=name)
@@ -236,10 +254,16 @@ def section_remedies(args, base: ActiveConfig) -> None:
     payload = {"optimum": best, "initial": initial, "variants": {}}
     for label in variants:
         runs = [r for r in rows if r["name"] == label]
+        failed = sum("error" in r for r in runs)
         m, se = mean_se([r["final"] for r in runs])
         mm, _ = mean_se([r["final_mean_policy"] for r in runs])
         left, left_mean = (best - m) / (best - initial), (best - mm) / (best - initial)
-        lines.append(f"{label:34} {m:>11.4f} ± {se:<6.4f} {left:>9.3f} {mm:>12.4f} {left_mean:>9.3f}")
+        note = (
+            f"  ({failed} of {len(runs)} diverged: {runs[[('error' in r) for r in runs].index(True)]['error'][:60]})"
+            if failed
+            else ""
+        )
+        lines.append(f"{label:34} {m:>11.4f} ± {se:<6.4f} {left:>9.3f} {mm:>12.4f} {left_mean:>9.3f}{note}")
         payload["variants"][label] = {
             "final_mean": m,
             "final_se": se,

@@ -159,8 +159,9 @@ class LinearGaussianPolicy:
         return LinearGaussianPolicy(weights=W, covariance=sigma)
 
 
-def floor_eigenvalues(matrix: Tensor, floor: float) -> Tensor:
-    """The symmetric ``matrix`` with its eigenvalues raised to at least ``floor``."""
+def floor_eigenvalues(matrix: Tensor, floor: float, *, max_condition: float = 1e12) -> Tensor:
+    """The symmetric ``matrix`` with its eigenvalues raised to at least ``floor`` and to at
+    least ``1/max_condition`` of the largest, so that its Cholesky factor exists in float64."""
     values, vectors = torch.linalg.eigh(matrix)
-    values = values.clamp_min(floor)
-    return (vectors * values) @ vectors.T
+    values = values.clamp_min(max(floor, float(values.max()) / max_condition))
+    return 0.5 * ((vectors * values) @ vectors.T + ((vectors * values) @ vectors.T).T)

@@ -81,3 +81,10 @@ def test_bad_input(generator):
         pol.fit(phi, torch.zeros(6, 3, dtype=D64), torch.ones(6, dtype=D64))
     with pytest.raises(ValueError, match="covariance must be 4 x 4"):
         LinearGaussianPolicy(weights=torch.zeros(4, 3, dtype=D64), covariance=torch.eye(3, dtype=D64))
+
+
+def test_eigenvalue_floor_caps_the_condition_number():
+    m = torch.diag(torch.tensor([1e8, 1e-10, 1.0], dtype=D64))
+    floored = floor_eigenvalues(m, 1e-10, max_condition=1e12)
+    assert float(torch.linalg.eigvalsh(floored).min()) == pytest.approx(1e-4)
+    torch.linalg.cholesky(floored)  # exists
