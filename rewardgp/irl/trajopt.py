@@ -1,0 +1,196 @@
+"""Trajectory optimisation for continuous IOC: demonstrations and the reward-loss metric.
+
+Levine and Koltun 2012 (section 7) make examples by optimising the action sequence under the
+true reward, from random initial controls ("locally optimal") or from a good global
+initialisation ("globally optimal"; the reference code seeds it with a discretised solve, here
+the best of many random starts). The metric is the *reward loss*: the true reward of paths
+optimal under the true reward minus the true reward of paths optimised under the learned reward,
+from the same start states.
+
+All trajectories of a call are optimised together by the shared L-BFGS minimiser on the sum of
+their (independent) objectives, which costs one batched rollout per evaluation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from rewardgp.irl.ioc import ControlTask, StageReward, Trajectories
+from rewardgp.optim import Interval, minimize
+
+
+def task_reward(task: ControlTask) -> StageReward:
+    """The task's true reward as a :class:`StageReward` (its ``true_state_reward`` and
+    ``true_control_reward``)."""
+    return StageReward(task.true_state_reward, task.true_control_reward)  # type: ignore[attr-defined]
+
+
+def optimize_controls(
+    task: ControlTask,
+    reward: StageReward,
+    starts: Tensor,
+    init_controls: Tensor,
+    *,
+    max_iter: int = 1000,
+    tolerance_grad: float = 1e-9,
+    bounded: bool = True,
+) -> Tensor:
+    """Locally maximise the summed reward over each action sequence, from ``init_controls``.
+
+    Args:
+        task: The dynamics and reward inputs.
+        reward: The reward to maximise.
+        starts: ``N x d_x`` start states.
+        init_controls: ``N x T x d_u`` initial controls (strictly inside the task's
+            ``control_bound``, when it has one).
+        max_iter: L-BFGS iterations.
+        tolerance_grad: Stop when every gradient entry is below this.
+        bounded: Keep controls inside the task's ``control_bound`` (if any) by a box transform.
+
+    Returns:
+        ``N x T x d_u`` optimised controls (detached).
+    """
+    bound = getattr(task, "control_bound", None) if bounded else None
+    constraints = {"u": Interval(-bound, bound)} if bound is not None else None
+    starts = starts.detach()
+
+    def objective(params: dict[str, Tensor]) -> Tensor:
+        return -reward.returns(task, Trajectories(starts, params["u"])).sum()
+
+    result = minimize(
+        objective,
+        {"u": init_controls.detach()},
+        constraints=constraints,
+        max_iter=max_iter,
+        tolerance_grad=tolerance_grad,
+        tolerance_change=1e-15,
+        history_size=50,
+    )
+    return result.params["u"]
+
+
+def best_of_starts(
+    task: ControlTask,
+    reward: StageReward,
+    starts: Tensor,
+    inits: Tensor,
+    *,
+    max_iter: int = 1000,
+) -> Tensor:
+    """For each start, optimise from each of ``R`` initial action sequences; keep the best.
+
+    Args:
+        starts: ``N x d_x``.
+        inits: ``R x N x T x d_u`` initial controls.
+
+    Returns:
+        ``N x T x d_u``: per start, the optimised sequence with the highest return under ``reward``.
+    """
+    R, N = inits.shape[:2]
+    flat_starts = starts.unsqueeze(0).expand(R, *starts.shape).reshape(R * N, -1)
+    flat = optimize_controls(task, reward, flat_starts, inits.reshape(R * N, *inits.shape[2:]), max_iter=max_iter)
+    with torch.no_grad():
+        returns = reward.returns(task, Trajectories(flat_starts, flat)).reshape(R, N)
+    best = returns.argmax(0)
+    return flat.reshape(R, N, *flat.shape[1:])[best, torch.arange(N)]
+
+
+def initial_controls(task: ControlTask, restarts: int, n: int, *, generator: torch.Generator | None) -> Tensor:
+    """``R x n x T x d_u`` starts for :func:`best_of_starts`: zero controls first, then random ones."""
+    random = task.sample_controls(restarts * n, generator=generator)  # type: ignore[attr-defined]
+    random = random.reshape(restarts, n, *random.shape[1:])
+    zero = torch.zeros_like(random[:1])
+    return torch.cat([zero, random[: restarts - 1]], dim=0) if restarts > 1 else zero
+
+
+def demonstrations(
+    task: ControlTask,
+    n: int,
+    *,
+    optimal: str = "local",
+    restarts: int = 16,
+    generator: torch.Generator | None = None,
+    starts: Tensor | None = None,
+) -> Trajectories:
+    """Examples optimised under the task's true reward.
+
+    Args:
+        task: The task (it must give ``sample_starts``, ``sample_controls`` and the true reward).
+        n: How many.
+        optimal: ``"local"``: one optimisation from random initial controls, so the example is
+            only locally optimal; ``"global"``: the best of ``restarts`` optimisations (zero
+            controls and random ones).
+        restarts: Starts per example for ``"global"``.
+        generator: The source of randomness (start states and initial controls).
+        starts: Given start states ``n x d_x`` instead of random ones.
+    """
+    if optimal not in ("local", "global"):
+        raise ValueError(f"optimal must be 'local' or 'global'; got {optimal!r}")
+    if n < 1:
+        raise ValueError(f"n must be >= 1; got {n}")
+    if starts is None:
+        starts = task.sample_starts(n, generator=generator)  # type: ignore[attr-defined]
+    truth = task_reward(task)
+    if optimal == "local":
+        init = task.sample_controls(n, generator=generator)  # type: ignore[attr-defined]
+        controls = optimize_controls(task, truth, starts, init)
+    else:
+        controls = best_of_starts(task, truth, starts, initial_controls(task, restarts, n, generator=generator))
+    return Trajectories(starts, controls)
+
+
+@dataclass(frozen=True)
+class RewardLoss:
+    """The reward loss of Levine and Koltun 2012 (section 7) from a set of start states.
+
+    Attributes:
+        optimal_return: ``N``, true return of the paths optimal under the true reward.
+        learned_return: ``N``, true return of the paths optimal under the learned reward.
+        optimal_paths: The paths optimal under the true reward.
+        learned_paths: The paths optimal under the learned reward.
+    """
+
+    optimal_return: Tensor
+    learned_return: Tensor
+    optimal_paths: Trajectories
+    learned_paths: Trajectories
+
+    @property
+    def loss(self) -> float:
+        """Mean over starts of ``optimal_return - learned_return``."""
+        return float((self.optimal_return - self.learned_return).mean())
+
+    @property
+    def relative(self) -> float:
+        """``sum(optimal - learned) / |sum(optimal)|``, the reference code's normalised loss."""
+        total = self.optimal_return.sum()
+        return float((self.optimal_return - self.learned_return).sum() / total.abs().clamp_min(1e-12))
+
+
+def reward_loss(
+    task: ControlTask,
+    learned: StageReward,
+    starts: Tensor,
+    *,
+    restarts: int = 8,
+    generator: torch.Generator | None = None,
+    optimal_paths: Trajectories | None = None,
+) -> RewardLoss:
+    """The reward loss of ``learned`` from ``starts`` (``N x d_x``).
+
+    Both rewards are optimised from the same ``restarts`` initial action sequences per start
+    (zero controls and random ones), each keeping its own best; the paths are then scored under
+    the true reward. ``optimal_paths`` reuses paths already optimised under the true reward.
+    """
+    inits = initial_controls(task, restarts, starts.shape[0], generator=generator)
+    truth = task_reward(task)
+    if optimal_paths is None:
+        optimal_paths = Trajectories(starts, best_of_starts(task, truth, starts, inits))
+    learned_paths = Trajectories(starts, best_of_starts(task, learned, starts, inits))
+    with torch.no_grad():
+        optimal_return = truth.returns(task, optimal_paths)
+        learned_return = truth.returns(task, learned_paths)
+    return RewardLoss(optimal_return, learned_return, optimal_paths, learned_paths)
