@@ -60,11 +60,16 @@ def make_task(task: str):
 
 
 def make_rater(task, seed: int, noise: float):
+    """The programmed expert as in the via-point benchmark: true reward (0-10 here) plus noise.
+
+    Not clipped onto ``[0, 10]``: clipped, two failed grasps are both rated exactly 0, and a GP
+    fitted to two equal ratings is flat and certain, so the lambda rule never asks again and
+    the run is lost (2 of 5 seeds for every acquisition function in a first version of this
+    benchmark).
+    """
     from rewardgp.raters.expert import ProgrammedExpert
 
-    return ProgrammedExpert(
-        task, noise_std=noise, scale=(0, 10), generator=torch.Generator().manual_seed(1_000_003 + seed)
-    )
+    return ProgrammedExpert(task, noise_std=noise, generator=torch.Generator().manual_seed(1_000_003 + seed))
 
 
 def _tag(name: str, cfg: ActiveConfig, extra: str = "") -> str:
@@ -267,7 +272,7 @@ def section_acquisitions(args) -> None:
         seconds = statistics.fmean(r["seconds"] for r in rows)
         title = (
             f"{task_name}: {iterations} iterations x {ActiveConfig().rollouts_per_iteration} rollouts, "
-            f"{args.seeds} seeds, expert noise {noise[task_name]:.4f} on a 0-10 scale; initial true return "
+            f"{args.seeds} seeds, expert noise {noise[task_name]:.4f} (true reward 0-10, not clipped); initial true return "
             f"{init:.3f}, oracle {o_final[0]:.3f} ± {o_final[1]:.3f}; {seconds:.0f} s per run"
         )
         text.append(format_table(table, title))

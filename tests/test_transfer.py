@@ -78,9 +78,9 @@ def test_transfer_with_zero_ratings_beats_the_initial_policy(source_model):
         learner.step()
     after = learner.evaluate()
     assert learner.num_queries == 0 and learner.model is source_model
-    # The initial policy's mean grasp scores 0 on the cylinder too. The same loop on a model
-    # fitted to the same outcomes with shuffled ratings ended at 0.0 on three objects; with
-    # the transferred model it ends near 8.
+    # The initial policy's mean grasp fails on the cylinder too. The same loop on a model
+    # fitted to the same outcomes with shuffled ratings ended at 0.5-1.7 on three objects
+    # (below their initial policies); with the transferred model at 6.2-7.6.
     assert before < 2.5
     assert after > 6.0, (before, after)
 
@@ -114,5 +114,5 @@ def test_new_ratings_are_added_to_the_transferred_ones_and_resume_exactly(source
 
 def test_a_reward_model_of_other_outcomes_is_refused():
     x, y = toy_data(d=3)
-    with pytest.raises(ValueError, match="6 outcome features"):
+    with pytest.raises(ValueError, match="7 outcome features"):
         ActiveRewardLearner(GraspTask("box_small"), None, ActiveConfig(), reward_model=RewardGP(x, y))

@@ -26,7 +26,7 @@ long along its own x axis, so the jaws should close across its narrow side: a go
 follows the object's (``yaw = s_yaw``), which is what makes the policy contextual.
 Cylinders and spheres look the same from every yaw.
 
-Outcome features ``o`` (``d = 6``, all relative to the hand or the commanded motion, so that
+Outcome features ``o`` (``d = 7``, all relative to the hand or the commanded motion, so that
 they mean the same for every object, which reward transfer needs; see :data:`OUTCOME_NAMES`):
 
 * ``lift``: the object's final height gain over the commanded lift (1: lifted all the way,
@@ -35,9 +35,12 @@ they mean the same for every object, which reward transfer needs; see :data:`OUT
   hold, relative to where it was when the shake began (m, clipped at 0.1).
 * ``tilt``: the largest rotation of the object relative to the hand over the same span (rad).
 * ``offset``: the distance of the object's centre from the grasp centre between the pads,
-  along the pads and vertically (the closing axis centres itself), when the shake begins (m,
-  clipped at 0.1).
-* ``contact``: the fraction of the shake and hold during which both pads touch the object.
+  along the pads and vertically (the closing axis centres itself), when the lift begins (m,
+  clipped at 0.1): where the jaws closed, on the object or beside it.
+* ``closed``: the fraction of the closing phase after the force ramp during which both pads
+  touch the object (1: the jaws closed on it before the lift; a weak grip chatters).
+* ``contact``: the fraction of the lift, shake and hold during which both pads touch the object
+  (how long it stayed in the hand).
 * ``force``: the mean measured pad force during the shake and hold (N).
 
 The hidden true grasp quality (:meth:`GraspTask.grasp_quality`, the programmed expert's
@@ -62,7 +65,7 @@ from torch import Tensor
 from rewardgp._checks import as_tensor, check_finite, check_same_length
 from rewardgp.tasks.base import EpisodicTask, Rollouts
 
-OUTCOME_NAMES = ("lift", "slip", "tilt", "offset", "contact", "force")
+OUTCOME_NAMES = ("lift", "slip", "tilt", "offset", "closed", "contact", "force")
 
 #: Columns of :attr:`Rollouts.paths` for this task: the model's ``qpos`` (object first) and
 #: the two pad forces.
@@ -209,7 +212,7 @@ class GraspSchedule:
     shake_amplitude: float = 0.02
     shake_yaw: float = 0.15
     shake_frequency: float = 2.5
-    open_force: float = 5.0
+    open_force: float = 1.0
 
     @property
     def duration(self) -> float:
@@ -236,11 +239,12 @@ class GraspTask(EpisodicTask):
 
     Initial policy: no offset, yaw 0 whatever the object's yaw, a grasp high on the object
     (the pads' centre at :attr:`initial_height_fraction` of its top, so they catch only its
-    upper edge) and a closing force too weak to hold any of the objects through the shake
-    (1 N); its mean grasp scores 0 on every object. Exploration: 1.5 cm in the offsets and the
-    height, 0.3 rad in yaw and 1.5 N in force, so that a few of the first rollouts hold the
-    object (10-20 % on the medium objects). A learner has to move the mean (lower, firmer,
-    turned with the object); shrinking the exploration alone gains nothing.
+    upper edge) and a closing force too weak to hold the objects through the shake
+    (0.5 N); its mean grasp fails on every object but the smallest cylinder and sphere.
+    Exploration: 1.5 cm in the offsets and the height, 0.3 rad in yaw and 1.5 N in force, so
+    that a few of the first rollouts hold the object (15-30 % on the medium objects). A learner
+    has to move the mean (lower, firmer, turned with the object); shrinking the exploration
+    alone gains nothing.
 
     Context features: ``phi(s) = (1, s_yaw / yaw_range)``. The approach offset is relative
     to the object's position, and the table is the same everywhere, so the object's position
@@ -329,6 +333,7 @@ class GraspTask(EpisodicTask):
         times = np.arange(self.steps + 1) * self.timestep
         self._times = times
         self._index = {
+            "settle": round((self.schedule.approach + self.schedule.ramp) / self.timestep),
             "lift": round(self.schedule.lift_start / self.timestep),
             "shake": round(self.schedule.shake_start / self.timestep),
         }
@@ -387,13 +392,13 @@ class GraspTask(EpisodicTask):
       <geom name="palm" type="box" size="0.02 {pad_y + py!r} 0.01" pos="0 0 {palm_z!r}" mass="0.4" rgba="0.3 0.3 0.32 1"/>
       <geom name="mast" type="cylinder" size="0.012 0.15" pos="0 0 {palm_z + 0.16!r}" mass="0.01" rgba="0.3 0.3 0.32 1" contype="0" conaffinity="0"/>
       <body name="left" gravcomp="1">
-        <joint name="left" type="slide" axis="0 -1 0" range="0 {FINGER_TRAVEL!r}" damping="8"/>
+        <joint name="left" type="slide" axis="0 -1 0" range="0 {FINGER_TRAVEL!r}" damping="2"/>
         <geom name="left_link" {link} pos="0 {link_y!r} {pz + link_half!r}"/>
         <geom name="left_pad" {pad} pos="0 {pad_y!r} 0"/>
         <site name="left_pad" {site} pos="0 {pad_y!r} 0"/>
       </body>
       <body name="right" gravcomp="1">
-        <joint name="right" type="slide" axis="0 1 0" range="0 {FINGER_TRAVEL!r}" damping="8"/>
+        <joint name="right" type="slide" axis="0 1 0" range="0 {FINGER_TRAVEL!r}" damping="2"/>
         <geom name="right_link" {link} pos="0 {-link_y!r} {pz + link_half!r}"/>
         <geom name="right_pad" {pad} pos="0 {-pad_y!r} 0"/>
         <site name="right_pad" {site} pos="0 {-pad_y!r} 0"/>
@@ -447,7 +452,7 @@ class GraspTask(EpisodicTask):
         """``(W0, Sigma0)``: ``5 x 2`` mean weights and a diagonal ``5 x 5`` covariance (class docstring)."""
         W0 = torch.zeros(self.parameter_dim, 2, dtype=self.dtype, device=self.device)
         W0[3, 0] = self.initial_height_fraction * self.object.top
-        W0[4, 0] = 1.0
+        W0[4, 0] = 0.5
         std = torch.tensor([0.015, 0.015, 0.3, 0.015, 1.5], dtype=self.dtype, device=self.device)
         return W0, torch.diag(std**2)
 
@@ -574,31 +579,36 @@ class GraspTask(EpisodicTask):
         undo[..., 0, 0], undo[..., 0, 1], undo[..., 1, 0], undo[..., 1, 1], undo[..., 2, 2] = c, s, -s, c, 1.0
         return local, undo @ rot
 
-    def _measures(self, qpos: np.ndarray, touch: np.ndarray, shake: int) -> dict[str, np.ndarray]:
-        """Lift, slip, tilt, offset, contact and force from states sampled so that index
-        ``shake`` is the start of the shake."""
+    def _measures(
+        self, qpos: np.ndarray, touch: np.ndarray, settle: int, lift: int, shake: int
+    ) -> dict[str, np.ndarray]:
+        """Lift, slip, tilt, offset, closed, contact and force from states sampled so that indices
+        ``settle``, ``lift`` and ``shake`` are the end of the force ramp and the starts of the
+        lift and of the shake."""
         local, rot = self._hand_frame(qpos)
         after_local, after_rot = local[:, shake:], rot[:, shake:]
         slip = np.linalg.norm(after_local - after_local[:, :1], axis=-1).max(axis=1)
         relative = np.swapaxes(after_rot[:, :1], -1, -2) @ after_rot
         cos_angle = np.clip((np.trace(relative, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0)
         tilt = np.arccos(cos_angle).max(axis=1)
-        offset = np.hypot(local[:, shake, 0], local[:, shake, 2])
-        lift = (qpos[:, -1, 2] - qpos[:, 0, 2]) / self.schedule.lift_height
-        pads = touch[:, shake:]
-        contact = (pads.min(axis=-1) > 0.1).mean(axis=1)
-        force = pads.mean(axis=(1, 2))
+        offset = np.hypot(local[:, lift, 0], local[:, lift, 2])
+        gain = (qpos[:, -1, 2] - qpos[:, 0, 2]) / self.schedule.lift_height
+        both = touch.min(axis=-1) > 0.1
+        closed = both[:, settle:lift].mean(axis=1)
+        contact = both[:, lift:].mean(axis=1)
+        force = touch[:, shake:].mean(axis=(1, 2))
         return {
-            "lift": np.clip(lift, -0.5, 1.5),
+            "lift": np.clip(gain, -0.5, 1.5),
             "slip": np.minimum(slip, 0.1),
             "tilt": tilt,
             "offset": np.minimum(offset, 0.1),
+            "closed": closed,
             "contact": contact,
             "force": force,
         }
 
     def _outcomes(self, qpos: np.ndarray, touch: np.ndarray) -> np.ndarray:
-        m = self._measures(qpos, touch, self._index["shake"])
+        m = self._measures(qpos, touch, self._index["settle"], self._index["lift"], self._index["shake"])
         return np.stack([m[name] for name in OUTCOME_NAMES], axis=-1)
 
     # ------------------------------------------------------------------ the expert's judgement
@@ -606,14 +616,23 @@ class GraspTask(EpisodicTask):
     def grasp_quality(self, rollouts: Rollouts) -> dict[str, Tensor]:
         """The programmed expert's grasp quality and its terms, from the recorded full state.
 
-        ``Q = 10 * held * (0.4 + 0.25 * stable + 0.2 * centred + 0.15 * gentle)``, in ``[0, 10]``:
+        ``Q = 10 * held * (0.4 + 0.25 * stable + 0.2 * centred + 0.15 * gentle)
+        + (1 - held) * (0.5 * centred + closed + grip)``, in ``[0, 10]``:
 
         * ``held`` = the object's final height gain over the commanded lift, clipped to
-          ``[0, 1]``: a dropped or unlifted object scores 0, whatever else.
+          ``[0, 1]``: a grasp that holds the object to the end scores 4-10.
+        * A failed grasp scores up to 2.5: 0.5 for closing where the object is (``centred``), 1
+          for how steadily the jaws were on it before the lift (``closed``) and 1 for how long
+          it stayed in the hand (``grip``, the fraction of the lift, shake and hold during
+          which both pads touched it). A person gives a near miss a mark or two and a wild
+          miss none; and ratings that tell failures apart keep a GP fitted to the first few,
+          often all failures, from being flat, which would end the questions for good (the
+          lambda rule finds a flat GP certain) and leave the policy without a direction.
         * ``stable`` = ``exp(-slip / 1 cm) * exp(-tilt / 0.2 rad)``: how little the object
           moved and turned in the hand during the shake and the hold.
         * ``centred`` = ``exp(-(offset / 2 cm)^2)``: the object's centre close to the grasp
-          centre between the pads (grasping the top of a box, or its end, is not centred).
+          centre between the pads when they closed (grasping the top of a box, or its end, is
+          not centred).
         * ``gentle`` = ``1 - force / max_force``: no harder a squeeze than needed.
 
         All four are read from :attr:`Rollouts.paths` (every joint position and both pad
@@ -621,20 +640,23 @@ class GraspTask(EpisodicTask):
         judge them, not from the learner's outcome features (which come from every step).
 
         Returns:
-            ``{"quality", "held", "stable", "centred", "gentle"}``, each ``n``.
+            ``{"quality", "held", "stable", "centred", "gentle", "closed", "grip"}``, each ``n``.
         """
         if rollouts.paths is None or rollouts.paths.shape[-1] != len(PATH_NAMES):
             raise ValueError(f"grasp_quality needs the rollouts' paths ({len(PATH_NAMES)} columns); got none or others")
         full = rollouts.paths.detach().cpu().double().numpy()
-        shake = self._index["shake"] // self.record_every
-        m = self._measures(full[..., :-2], full[..., -2:], shake)
+        settle, lift, shake = (self._index[k] // self.record_every for k in ("settle", "lift", "shake"))
+        m = self._measures(full[..., :-2], full[..., -2:], settle, lift, shake)
         held = np.clip(m["lift"], 0.0, 1.0)
         stable = np.exp(-m["slip"] / 0.01) * np.exp(-m["tilt"] / 0.2)
         centred = np.exp(-((m["offset"] / 0.02) ** 2))
         gentle = 1.0 - np.clip(m["force"] / self.max_force, 0.0, 1.0)
+        grip = m["contact"]
         quality = 10.0 * held * (0.4 + 0.25 * stable + 0.2 * centred + 0.15 * gentle)
+        quality = quality + (1.0 - held) * (0.5 * centred + m["closed"] + grip)
         as_t = dict(dtype=rollouts.outcomes.dtype, device=rollouts.outcomes.device)
         terms = {"quality": quality, "held": held, "stable": stable, "centred": centred, "gentle": gentle}
+        terms.update(closed=m["closed"], grip=grip)
         return {k: torch.as_tensor(v, **as_t) for k, v in terms.items()}
 
     def true_reward(self, rollouts: Rollouts) -> Tensor:

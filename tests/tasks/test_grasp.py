@@ -94,20 +94,21 @@ def test_simulation_is_deterministic(generator):
 def test_outcomes_against_mujoco_kinematics(task, generator):
     contexts = task.sample_contexts(3, generator=generator)
     rollouts = task.execute(contexts, grasps(task, contexts, along=0.01))
-    paths = rollouts.paths.numpy()
-    shake = round(task.schedule.shake_start / task.timestep) // task.record_every
+    paths, s = rollouts.paths.numpy(), task.schedule
+    start, shake = (round(t / task.timestep) // task.record_every for t in (s.lift_start, s.shake_start))
     model, data = task.model, mujoco.MjData(task.model)
     base, obj = model.body("base").id, model.body("object").id
     for i in range(3):
         rel_pos, rel_rot = [], []
-        for q in paths[i, shake:, : model.nq]:
+        for q in paths[i, start:, : model.nq]:
             data.qpos[:] = q
             mujoco.mj_kinematics(model, data)
             R = data.xmat[base].reshape(3, 3)
             rel_pos.append(R.T @ (data.xpos[obj] - data.xpos[base]))
             rel_rot.append(R.T @ data.xmat[obj].reshape(3, 3))
-        slip = max(np.linalg.norm(p - rel_pos[0]) for p in rel_pos)
-        tilt = max(math.acos(np.clip((np.trace(rel_rot[0].T @ r) - 1) / 2, -1, 1)) for r in rel_rot)
+        k = shake - start
+        slip = max(np.linalg.norm(p - rel_pos[k]) for p in rel_pos[k:])
+        tilt = max(math.acos(np.clip((np.trace(rel_rot[k].T @ r) - 1) / 2, -1, 1)) for r in rel_rot[k:])
         offset = math.hypot(rel_pos[0][0], rel_pos[0][2])
         quality = task.grasp_quality(rollouts[i])
         stable = math.exp(-slip / 0.01) * math.exp(-tilt / 0.2)
@@ -152,9 +153,9 @@ def test_a_short_learning_run_improves_the_grasp():
         learner.step()
     after = learner.evaluate()
     # The initial policy grasps the box's upper edge with too weak a force (its mean grasp
-    # scores 0). The same loop rated with uniform noise instead (a learner that cannot
-    # learn) ended at 0.0-3.2 on seeds 0-2; rated by the expert it ends above 7.5 with 10-25
-    # ratings.
+    # scores about 0.1). The same loop rated with uniform noise instead (a learner that
+    # cannot learn) ended at 0.1-0.9 on seeds 0-2; rated by the expert it ends near 8 here
+    # with about a dozen ratings.
     assert before < 2.0
     assert after > 6.0, (before, after)
     assert learner.num_queries < 10 * 30 / 4
