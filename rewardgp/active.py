@@ -81,7 +81,7 @@ class ActiveConfig:
     reuse: int = 5
     covariance: str = "diagonal"
     shrinkage: float = 0.0
-    entropy_bound: float | None = 0.5
+    entropy_bound: float | None = 0.3
     ard: bool = False
     refit_limit: int = 500
     eval_rollouts: int = 100

@@ -71,7 +71,7 @@ class ActiveRewardTrainerConfig:
     reuse: int = 5
     covariance: str = "diagonal"
     shrinkage: float = 0.0
-    entropy_bound: float | None = 0.5
+    entropy_bound: float | None = 0.3
     # Evaluation and output.
     eval_rollouts: int = 100
     plot_every: int = 5
