@@ -39,7 +39,7 @@ import math
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Protocol
 
 import gpytorch
@@ -121,8 +121,9 @@ class ControlTask(Protocol):
         ``(x_{t-1}, u_t)`` along the rolled-out trajectories."""
         ...
 
-    def reward_inputs(self, states: Tensor) -> Tensor:
-        """The reward inputs ``z = phi(x)``, ``... x d_z``, twice differentiable by autograd."""
+    def reward_inputs(self, states: Tensor, *, second_order: bool = False) -> Tensor:
+        """The reward inputs ``z = phi(x)``, ``... x d_z``, differentiable by autograd (twice
+        when ``second_order``)."""
         ...
 
 
@@ -212,7 +213,7 @@ def input_derivatives(task: ControlTask, states: Tensor) -> InputDerivatives:
     """
     with torch.enable_grad():
         x = states.detach().requires_grad_(True)
-        z = task.reward_inputs(x)
+        z = task.reward_inputs(x, second_order=True)
         d_z, d_x = z.shape[-1], x.shape[-1]
         rows = []
         for k in range(d_z):
@@ -551,7 +552,9 @@ class LinearReward(IOCReward):
         control_features: See :class:`IOCReward`.
         input_dim: ``d_z``.
         control_dim: ``d_u``.
-        init_scale: Standard deviation of the random initial weights (the reference code uses 0.01).
+        init_scale: Standard deviation of random initial weights; 0 (the default) starts from
+            zero, where every ``-H`` is positive definite (the reference code uses 0.01 and the
+            dummy feature).
         weight_prior_std: When given, a Gaussian prior ``N(0, std^2)`` on each state weight
             (in units of the control cost); none by default.
     """
@@ -563,7 +566,7 @@ class LinearReward(IOCReward):
         *,
         input_dim: int,
         control_dim: int,
-        init_scale: float = 0.01,
+        init_scale: float = 0.0,
         weight_prior_std: float | None = None,
         dtype: torch.dtype = torch.float64,
     ) -> None:
@@ -1023,23 +1026,30 @@ def fit(
     *,
     init: dict[str, Tensor] | None = None,
     scale_prior_mean: float = 10.0,
-    max_iter: int = 200,
+    max_iter: int = 500,
     max_rounds: int = 20,
     tolerance: float = 1e-5,
     tolerance_grad: float = 1e-4,
     tolerance_change: float = 1e-9,
+    always_dummy: bool = False,
     generator: torch.Generator | None = None,
     progress: bool = False,
 ) -> IOCResult:
     """Maximise the Laplace likelihood of the demonstrations (plus the reward's log prior).
 
     The objective is :class:`Profile`'s (the scale profiled out under its weak prior) plus
-    ``reward.log_prior``. The dummy feature and its augmented Lagrangian schedule follow the
+    ``reward.log_prior``, minimised by the shared L-BFGS. Where ``-H`` is not positive definite
+    the objective is undefined; L-BFGS is handed a large finite value there, so that its line
+    search backs off, and ``log|-H|`` is a barrier against reaching that boundary from inside.
+
+    When the start is infeasible (some ``-H`` not positive definite; or always, with
+    ``always_dummy``), the dummy feature and its augmented Lagrangian schedule follow the
     reference code (``Auglag``): ``theta_r`` starts at :func:`find_feasible_dummy`; each round
-    minimises ``-objective(theta, theta_r) + 1/2 mu theta_r^2 - lam theta_r`` by the shared L-BFGS
-    (``theta_r`` kept positive by a transform); then ``lam <- lam - mu theta_r``, and ``mu`` grows
-    tenfold when ``theta_r`` did not at least halve. It stops when ``theta_r <= tolerance`` after a
-    converged round or for two rounds in a row, or after ``max_rounds`` rounds.
+    minimises ``-objective(theta, theta_r) + 1/2 mu theta_r^2 - lam theta_r`` (``theta_r`` kept
+    positive by a transform); then ``lam <- lam - mu theta_r``, and ``mu`` grows tenfold when
+    ``theta_r`` did not at least halve. It stops when ``theta_r <= tolerance`` after a converged
+    round or for two rounds in a row, or after ``max_rounds`` rounds. A feasible start needs no
+    dummy and runs one round without it.
 
     Args:
         task: The dynamics and reward inputs.
@@ -1047,11 +1057,14 @@ def fit(
         demos: The demonstrations.
         init: Initial parameters (default: ``reward.initial_params``).
         scale_prior_mean: ``s_0`` of the scale's prior (:class:`Profile`): larger is weaker.
-        max_iter: L-BFGS iterations per round (the reference uses 200).
+        max_iter: L-BFGS iterations per round (the reference uses 200 per round; one round from
+            a feasible start gets the default 500).
         max_rounds: Augmented Lagrangian rounds at most (the reference uses 20).
         tolerance: When ``theta_r`` counts as zero.
         tolerance_grad: L-BFGS's gradient tolerance.
-        tolerance_change: L-BFGS's tolerance on the change of the objective (absolute).
+        tolerance_change: L-BFGS's tolerance on the change of the objective, relative to the
+            objective's magnitude at the start of the round.
+        always_dummy: Run the dummy-feature schedule even from a feasible start.
         generator: For the initial parameters.
         progress: Show a progress bar over rounds.
 
@@ -1061,21 +1074,28 @@ def fit(
     started = time.perf_counter()
     likelihood = Likelihood(task, reward, demos, scale_prior_mean=scale_prior_mean)
     params = {k: v.detach().clone() for k, v in (init or reward.initial_params(generator=generator)).items()}
-    theta_r = find_feasible_dummy(likelihood, params)
-    constraints: dict[str, Constraint] = {**reward.constraints(), "theta_r": Positive()}
+    with torch.no_grad():
+        feasible_start = bool(likelihood.terms(params).feasible.all())
+    use_dummy = always_dummy or not feasible_start
+    theta_r = find_feasible_dummy(likelihood, params) if use_dummy else 0.0
+    constraints: dict[str, Constraint] = dict(reward.constraints())
+    if use_dummy:
+        constraints["theta_r"] = Positive()
 
     def base(p: dict[str, Tensor]) -> Tensor:
         rest = {k: v for k, v in p.items() if k != "theta_r"}
         factor = reward.factor(rest)
-        return -(likelihood.profile(rest, p["theta_r"], factor=factor).objective + reward.log_prior(rest, factor))
+        dummy = p.get("theta_r", 0.0)
+        return -(likelihood.profile(rest, dummy, factor=factor).objective + reward.log_prior(rest, factor))
 
-    # mu as the reference initialises it: 0.1 mean |gradient| / theta_r, clamped to [1e-2, 1e2].
-    start = {k: v.clone().requires_grad_(True) for k, v in params.items()}
-    start["theta_r"] = torch.tensor(theta_r, dtype=reward.dtype, requires_grad=True)
-    grads = torch.autograd.grad(base(start), list(start.values()), allow_unused=True)
-    mean_grad = torch.cat([g.reshape(-1).abs() for g in grads if g is not None]).mean().item()
-    mu = min(max(0.1 * mean_grad / theta_r, 1e-2), 1e2)
-    lam = 0.0
+    mu = lam = 0.0
+    if use_dummy:
+        # mu as the reference initialises it: 0.1 mean |gradient| / theta_r, clamped to [1e-2, 1e2].
+        start = {k: v.clone().requires_grad_(True) for k, v in params.items()}
+        start["theta_r"] = torch.tensor(theta_r, dtype=reward.dtype, requires_grad=True)
+        grads = torch.autograd.grad(base(start), list(start.values()), allow_unused=True)
+        mean_grad = torch.cat([g.reshape(-1).abs() for g in grads if g is not None]).mean().item()
+        mu = min(max(0.1 * mean_grad / theta_r, 1e-2), 1e2)
 
     rounds: list[AugLagRound] = []
     iterations = evaluations = satisfied = 0
@@ -1084,7 +1104,7 @@ def fit(
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=max_rounds, desc="IOC augmented Lagrangian", leave=False)
+        bar = tqdm(total=max_rounds if use_dummy else 1, desc="continuous IOC", leave=False)
     while True:
         if rounds:
             lam = lam - mu * theta_r
@@ -1096,20 +1116,26 @@ def fit(
             value = base(p)
             if not torch.isfinite(value):
                 return sum(v.sum() for v in p.values()) * 0.0 + _INFEASIBLE
+            if "theta_r" not in p:
+                return value
             w = p["theta_r"]
             return value + 0.5 * mu * w * w - lam * w
 
-        init_r = {**params, "theta_r": torch.tensor(max(theta_r, 1e-300), dtype=reward.dtype)}
+        init_r = dict(params)
+        if use_dummy:
+            init_r["theta_r"] = torch.tensor(max(theta_r, 1e-300), dtype=reward.dtype)
+        with torch.no_grad():
+            magnitude = abs(float(objective(init_r)))
         result = minimize(
             objective,
             init_r,
             constraints=constraints,
             max_iter=max_iter,
             tolerance_grad=tolerance_grad,
-            tolerance_change=tolerance_change,
+            tolerance_change=tolerance_change * max(1.0, magnitude),
         )
         params = {k: v for k, v in result.params.items() if k != "theta_r"}
-        theta_r = float(result.params["theta_r"])
+        theta_r = float(result.params["theta_r"]) if use_dummy else 0.0
         iterations += result.iterations
         evaluations += result.evaluations
         with torch.no_grad():
@@ -1118,6 +1144,8 @@ def fit(
         if bar is not None:
             bar.update(1)
             bar.set_postfix(log_likelihood=f"{ll:.4g}", theta_r=f"{theta_r:.2e}")
+        if not use_dummy:
+            break
         # As the reference: stop once theta_r is at the tolerance and L-BFGS converged, or two
         # rounds after theta_r first got there.
         satisfied = satisfied + 1 if theta_r <= tolerance else 0

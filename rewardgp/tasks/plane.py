@@ -83,8 +83,8 @@ class Plane:
         shape = (*controls.shape[:-1], 2, 2)
         return eye.expand(shape), eye.expand(shape)
 
-    def reward_inputs(self, states: Tensor) -> Tensor:
-        """The position itself."""
+    def reward_inputs(self, states: Tensor, *, second_order: bool = False) -> Tensor:
+        """The position itself (affine: every order of derivative is exact)."""
         return states
 
     # -- the true reward ------------------------------------------------------------------------
