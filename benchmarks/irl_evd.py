@@ -1,7 +1,7 @@
 """EVD against the number of demonstrations, MaxEnt IRL vs GPIRL, in training and in transfer
 (Levine et al. 2011, Fig. 3 and 5; the protocol of the toolkit's ``NIPS11_Tests/``).
 
-Each point runs the IRL trainer's protocol (``trainers.irl.run_irl``): a random world per
+Each point runs the IRL trainer's protocol (``rewardgp.irl_experiment.run_irl``, which the trainer runs too): a random world per
 seed, demonstrations from the soft-optimal policy of its true reward (8 steps on objectworld,
 32 on highway), the learner, the EVD of the greedy policy for the learned reward in the
 training world and, averaged, in 4 new random worlds read off their features. What the paper
@@ -22,7 +22,7 @@ import statistics
 from pathlib import Path
 
 from benchmarks._common import set_threads
-from trainers.irl import IRLTrainerConfig, run_irl
+from rewardgp.irl_experiment import IRLProtocol, run_irl
 
 RESULTS = Path(__file__).parent / "results"
 
@@ -35,7 +35,7 @@ def run_points(env: str, size: int, counts: list[int], seeds: dict[int, int], pa
             for method in ("maxent", "gpirl"):
                 if (method, demos, seed) in done:
                     continue
-                cfg = IRLTrainerConfig(method=method, env=env, size=size, demos=demos, seed=seed, run_dir="-")
+                cfg = IRLProtocol(method=method, env=env, size=size, demos=demos, seed=seed)
                 summary = run_irl(cfg).summary
                 point = {k: summary[k] for k in ("method", "demos", "seed", "evd_train", "evd_transfer", "fit_seconds")}
                 points.append(point)

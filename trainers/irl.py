@@ -21,29 +21,22 @@ transfer world) and ``true_reward.npy`` (the same layout, the true rewards).
 
 from __future__ import annotations
 
-import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from rewardgp.irl.demonstrations import Demonstration, sample_demonstrations
-from rewardgp.irl.gpirl import GPIRLConfig, gpirl
-from rewardgp.irl.maxent import maxent_irl
-from rewardgp.irl.metrics import expected_value_difference
-from rewardgp.irl.soft_vi import soft_value_iteration
+from rewardgp.irl_experiment import IRLProtocol, run_irl
 from rewardgp.logging import RunLogger, write_json
 from trainers._app import hydra_main
-
-METHODS = ("maxent", "gpirl")
-ENVS = ("objectworld", "highway")
 
 
 @dataclass
 class IRLTrainerConfig:
-    """The trainer's configuration; every field is a ``key=value`` override."""
+    """The trainer's configuration; every field is a ``key=value`` override (see
+    :class:`rewardgp.irl_experiment.IRLProtocol` for the protocol's fields)."""
 
     method: str = "gpirl"
     env: str = "objectworld"
@@ -59,101 +52,9 @@ class IRLTrainerConfig:
     restarts: int = 5  # GPIRL: random starts of u
     threads: int = 1
 
-
-@dataclass(frozen=True)
-class IRLRun:
-    """What one run produced (also what :func:`run` writes).
-
-    Attributes:
-        summary: The ``summary.json`` content.
-        worlds: The training world first, then the transfer worlds.
-        learned: ``(1 + transfers) x S`` learned rewards, training world first.
-        demonstrations: The demonstrations the learner saw.
-        result: The learner's result object (``MaxEntResult`` or ``GPIRLResult``).
-    """
-
-    summary: dict[str, Any]
-    worlds: list[Any]
-    learned: torch.Tensor
-    demonstrations: Demonstration
-    result: Any
-
-
-def build_world(env: str, size: int, *, generator: torch.Generator, determinism: float, discount: float) -> Any:
-    """A random world by name: an ``ObjectWorld`` or a ``Highway`` (both have ``mdp``,
-    ``features``, ``reward`` and ``describe()``)."""
-    if env == "objectworld":
-        from rewardgp.tasks.objectworld import objectworld
-
-        return objectworld(size, determinism=determinism, discount=discount, generator=generator)
-    if env == "highway":
-        from rewardgp.tasks.highway import highway
-
-        # The toolkit's traffic density: 17 civilian and 3 police vehicles on 32 cells.
-        cars = (round(17 * size / 32), max(1, round(3 * size / 32)))
-        return highway(size, num_cars=cars, determinism=determinism, discount=discount, generator=generator)
-    raise ValueError(f"env must be one of {ENVS}; got {env!r}")
-
-
-def run_irl(cfg: IRLTrainerConfig, *, logger: RunLogger | None = None) -> IRLRun:
-    """One run of the protocol (no files written; :func:`run` writes them)."""
-    if cfg.method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}; got {cfg.method!r}")
-    if cfg.demos < 1 or cfg.transfers < 0:
-        raise ValueError(f"demos must be >= 1 and transfers >= 0; got {cfg.demos}, {cfg.transfers}")
-    generator = torch.Generator().manual_seed(cfg.seed)
-    world = build_world(cfg.env, cfg.size, generator=generator, determinism=cfg.determinism, discount=cfg.discount)
-    length = cfg.demo_length or (8 if cfg.env == "objectworld" else 32)
-    expert = soft_value_iteration(world.mdp, world.reward).policy
-    demos = sample_demonstrations(world.mdp, expert, num_trajectories=cfg.demos, horizon=length, generator=generator)
-    start = time.perf_counter()
-    if cfg.method == "maxent":
-        result = maxent_irl(world.mdp, world.features, demos)
-        objective = [-v for v in result.optimization.values]
-    else:
-
-        def callback(stage: str, index: int, value: float) -> None:
-            if logger is not None and stage == "start":
-                logger.scalars({"gpirl/log_posterior_per_start": value}, index)
-
-        config = GPIRLConfig(inducing_count=cfg.inducing, initial_rewards=cfg.restarts)
-        result = gpirl(world.mdp, world.features, demos, config=config, generator=generator, callback=callback)
-        objective = [-v for v in result.optimization.values]
-        if logger is not None:
-            for index, value in enumerate(result.start_values):
-                logger.scalars({"gpirl/log_posterior_per_restart": value}, index)
-    fit_seconds = time.perf_counter() - start
-
-    worlds = [world] + [
-        build_world(cfg.env, cfg.size, generator=generator, determinism=cfg.determinism, discount=cfg.discount)
-        for _ in range(cfg.transfers)
-    ]
-    learned = torch.stack([result.reward] + [result.reward_for(w.features) for w in worlds[1:]])
-    evds = [float(expected_value_difference(w.mdp, w.reward, r)) for w, r in zip(worlds, learned, strict=True)]
-    if logger is not None:
-        for step, value in enumerate(objective):
-            logger.scalars({"objective": value}, step)
-        logger.scalars({"evd/train": evds[0]}, 0)
-        for index, value in enumerate(evds[1:]):
-            logger.scalars({"evd/transfer": value}, index)
-    summary = {
-        "method": cfg.method,
-        "env": cfg.env,
-        "size": cfg.size,
-        "demos": cfg.demos,
-        "demo_length": length,
-        "seed": cfg.seed,
-        "evd_train": evds[0],
-        "evd_transfer": float(np.mean(evds[1:])) if evds[1:] else None,
-        "evd_transfer_each": evds[1:],
-        "fit_seconds": fit_seconds,
-        "objective": objective[-1] if objective else None,
-        "states": world.mdp.num_states,
-        "features": int(world.features.shape[1]),
-        "reward_rows": ["train"] + [f"transfer_{k}" for k in range(cfg.transfers)],
-        "config": asdict(cfg),
-    }
-    return IRLRun(summary=summary, worlds=worlds, learned=learned, demonstrations=demos, result=result)
+    def protocol(self) -> IRLProtocol:
+        """The library's protocol from these settings."""
+        return IRLProtocol(**{f.name: getattr(self, f.name) for f in fields(IRLProtocol)})
 
 
 def run(cfg: IRLTrainerConfig) -> dict[str, Any]:
@@ -161,7 +62,7 @@ def run(cfg: IRLTrainerConfig) -> dict[str, Any]:
     torch.set_num_threads(cfg.threads)
     run_dir = Path(cfg.run_dir)
     with RunLogger(run_dir) as logger:
-        out = run_irl(cfg, logger=logger)
+        out = run_irl(cfg.protocol(), logger=logger)
         logger.hparams(
             {k: v for k, v in asdict(cfg).items() if k != "run_dir"},
             {"evd_train": out.summary["evd_train"], "evd_transfer": out.summary["evd_transfer"] or float("nan")},
