@@ -115,12 +115,22 @@ def one_run(
     }
 
 
-def run_all(jobs: list[tuple], workers: int) -> list[dict[str, Any]]:
+def run_all(jobs: list[tuple], workers: int, attempts: int = 3) -> list[dict[str, Any]]:
+    """Run the jobs, in ``workers`` processes; a killed worker costs only its unfinished
+    iterations (runs resume from their checkpoints), so the batch is tried again."""
     if workers <= 1:
         return [one_run(*job) for job in jobs]
     from joblib import Parallel, delayed
+    from joblib.externals.loky.process_executor import TerminatedWorkerError
 
-    return Parallel(n_jobs=workers, verbose=5)(delayed(one_run)(*job) for job in jobs)
+    for attempt in range(attempts):
+        try:
+            return Parallel(n_jobs=workers, verbose=5)(delayed(one_run)(*job) for job in jobs)
+        except TerminatedWorkerError as err:
+            if attempt == attempts - 1:
+                raise
+            print(f"a worker was terminated ({err.__class__.__name__}); resuming the batch")
+    raise AssertionError("unreachable")
 
 
 def save(section: str, text: str, payload: Any) -> None:
