@@ -49,6 +49,8 @@ from torch import Tensor
 from torch.func import functional_call
 
 from rewardgp._checks import as_tensor, check_finite
+from rewardgp.irl.mdp import TabularMDP
+from rewardgp.irl.soft_vi import soft_value_iteration_finite
 from rewardgp.models import squared_exponential
 from rewardgp.optim import Constraint, Positive, minimize
 
@@ -374,7 +376,7 @@ def laplace_terms(
         stage: The per-step reward derivatives at the demonstrations.
         lin: The dynamics Jacobians there.
         dummy: ``theta_r``, the weight of the dummy feature ``-1/2 ||u||^2`` (a scalar, may
-            require grad).
+            require grad; or ``N`` weights, one per trajectory).
         solve: Also return ``h = H^-1 g``.
 
     Where some ``-H`` is not positive definite its row's values are garbage, replaced by ``-inf``
@@ -390,6 +392,9 @@ def laplace_terms(
     Q[..., :d_x, :d_x] = -hxx
     Q[..., :d_x, d_x] = -gx
     Q[..., d_x, :d_x] = -gx
+    dummy = torch.as_tensor(dummy, dtype=dtype, device=device)
+    if dummy.dim() == 1:  # one weight per trajectory
+        dummy = dummy[:, None, None, None]
     R = -huu + dummy * torch.eye(d_u, dtype=dtype, device=device)
     A = torch.zeros(N, T, a, a, dtype=dtype, device=device)
     A[..., :d_x, :d_x] = lin.A
@@ -662,7 +667,13 @@ class GPReward(IOCReward):
         outputscale: The initial ``beta``.
         noise: The damping ``noise`` (``2 sigma^2`` in GPIRL's notation).
         ard_weight: The weight inside the sparsity prior.
-        init_scale: The initial values ``y`` are uniform on ``[0, init_scale]``.
+        init_scale: The initial whitened values are uniform on ``[0, init_scale]`` (0: a flat
+            reward, where every ``-H`` is positive definite).
+        learn_outputscale: Learn ``beta`` too. Off by default: the reward's amplitude against the
+            control cost is already free through ``y``, and the penalty on ``K^-1`` rewards a
+            larger ``beta`` without end; learned, it kept growing with the iterations and the
+            learned reward overfitted the examples (on the plane, 16 examples: relative test
+            loss 0.47 after 1500 iterations against 0.07 with ``beta`` fixed).
     """
 
     def __init__(
@@ -678,6 +689,7 @@ class GPReward(IOCReward):
         noise: float = 1e-2,
         ard_weight: float = 0.1,
         init_scale: float = 0.0,
+        learn_outputscale: bool = False,
     ) -> None:
         inducing = as_tensor("inducing", inducing, ndim=2)
         check_finite("inducing", inducing)
@@ -694,6 +706,7 @@ class GPReward(IOCReward):
         self.noise = noise
         self.ard_weight = ard_weight
         self.init_scale = init_scale
+        self.learn_outputscale = learn_outputscale
 
     @classmethod
     def for_task(
@@ -725,21 +738,29 @@ class GPReward(IOCReward):
     def initial_params(self, *, generator: torch.Generator | None = None) -> dict[str, Tensor]:
         M = self.inducing.shape[0]
         v = torch.rand(M, generator=generator, dtype=self.dtype).to(self.inducing.device) * self.init_scale
-        return {
+        params = {
             "whitened": v,
             "raw_lengthscale": self.kernel.base_kernel.raw_lengthscale.detach().clone(),
-            "raw_outputscale": self.kernel.raw_outputscale.detach().clone(),
             **{k: v.to(self.inducing.device) for k, v in self._control_init().items()},
         }
+        if self.learn_outputscale:
+            params["raw_outputscale"] = self.kernel.raw_outputscale.detach().clone()
+        return params
+
+    def _raw_outputscale(self, params: dict[str, Tensor]) -> Tensor:
+        return params["raw_outputscale"] if "raw_outputscale" in params else self.kernel.raw_outputscale.detach()
 
     def _kernel_params(self, params: dict[str, Tensor]) -> dict[str, Tensor]:
-        return {"base_kernel.raw_lengthscale": params["raw_lengthscale"], "raw_outputscale": params["raw_outputscale"]}
+        return {
+            "base_kernel.raw_lengthscale": params["raw_lengthscale"],
+            "raw_outputscale": self._raw_outputscale(params),
+        }
 
     def hyperparameters(self, params: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         """``(lengthscale d_z, outputscale)`` at ``params``, through the kernel's constraints."""
         base = self.kernel.base_kernel
         lengthscale = base.raw_lengthscale_constraint.transform(params["raw_lengthscale"]).reshape(-1)
-        outputscale = self.kernel.raw_outputscale_constraint.transform(params["raw_outputscale"])
+        outputscale = self.kernel.raw_outputscale_constraint.transform(self._raw_outputscale(params))
         return lengthscale, outputscale
 
     def _kuu(self, params: dict[str, Tensor]) -> Tensor:
@@ -1168,4 +1189,98 @@ def fit(
         evaluations=evaluations,
         seconds=time.perf_counter() - started,
         converged=theta_r <= tolerance and rounds[-1].converged,
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# The tabular baseline: MaxEnt IRL on a discretised task
+# ---------------------------------------------------------------------------------------------
+
+
+class DiscreteTask(Protocol):
+    """A task discretised into a finite-horizon tabular MDP (e.g. ``Plane.discretize``).
+
+    Attributes:
+        mdp: The MDP (discount 1).
+        features: ``S x A x F`` features of each state-action pair.
+    """
+
+    mdp: TabularMDP
+    features: Tensor
+
+    def state_weights(self, points: Tensor) -> tuple[Tensor, Tensor]:
+        """Indices and interpolation weights (``... x K`` each) of continuous states."""
+        ...
+
+    def action_weights(self, controls: Tensor) -> tuple[Tensor, Tensor]:
+        """Indices and interpolation weights (``... x K`` each) of continuous controls."""
+        ...
+
+
+@dataclass(frozen=True)
+class DiscreteMaxEntResult:
+    """MaxEnt IRL on a discretised task.
+
+    Attributes:
+        weights: ``F`` learned weights of the discrete task's features.
+        log_likelihood: The demonstrations' (fractional) log-likelihood at ``weights``.
+        seconds: Wall time of the fit.
+        iterations: L-BFGS iterations.
+    """
+
+    weights: Tensor
+    log_likelihood: float
+    seconds: float
+    iterations: int
+
+
+def discretized_maxent(
+    discrete: DiscreteTask, task: ControlTask, demos: Trajectories, *, l2: float = 1e-6, max_iter: int = 500
+) -> DiscreteMaxEntResult:
+    """Finite-horizon MaxEnt IRL (Ziebart et al. 2008) on a discretised task, the baseline of
+    Levine and Koltun 2012 (section 7), as the reference code's ``MaxEnt/maxentrun.m``.
+
+    Each demonstrated step ``(x_{t-1}, u_t)`` is spread over the discrete state-action pairs by
+    the product of its state and action interpolation weights; the likelihood
+    ``sum_t sum_{s,a} mu_t(s, a) log pi_t(a | s)`` of the time-indexed soft-optimal policy for
+    ``r = F w`` (soft value iteration over the horizon, :mod:`rewardgp.irl.soft_vi`) is maximised
+    by the shared L-BFGS.
+
+    Args:
+        discrete: The discretised task.
+        task: The continuous task (for the demonstrations' states).
+        demos: The demonstrations.
+        l2: A small ``l2/2 ||w||^2`` keeping the weights finite where the data leave a direction free.
+        max_iter: L-BFGS iterations.
+    """
+    started = time.perf_counter()
+    mdp = discrete.mdp
+    with torch.no_grad():
+        states = task.rollout(demos.starts, demos.controls)
+    previous = torch.cat([demos.starts.unsqueeze(1), states[:, :-1]], dim=1)  # N x T x d_x
+    s_idx, s_w = discrete.state_weights(previous)
+    a_idx, a_w = discrete.action_weights(demos.controls)
+    T = demos.controls.shape[1]
+    S, A = mdp.num_states, mdp.num_actions
+    pair = s_idx.unsqueeze(-1) * A + a_idx.unsqueeze(-2)  # N x T x K x K
+    weight = s_w.unsqueeze(-1) * a_w.unsqueeze(-2)
+    counts = torch.zeros(T, S * A, dtype=mdp.dtype, device=mdp.device)
+    time_index = torch.arange(T, device=mdp.device).view(1, T, 1, 1).expand_as(pair)
+    counts.index_put_((time_index.reshape(-1), pair.reshape(-1)), weight.reshape(-1).to(mdp.dtype), accumulate=True)
+    counts = counts.view(T, S, A)
+    features = discrete.features
+
+    def objective(params: dict[str, Tensor]) -> Tensor:
+        w = params["w"]
+        solution = soft_value_iteration_finite(mdp, features @ w, horizon=T)
+        return -(counts * solution.log_policy).sum() + 0.5 * l2 * (w * w).sum()
+
+    w0 = torch.zeros(features.shape[-1], dtype=mdp.dtype, device=mdp.device)
+    result = minimize(objective, {"w": w0}, max_iter=max_iter, tolerance_grad=1e-7)
+    w = result.params["w"]
+    return DiscreteMaxEntResult(
+        weights=w,
+        log_likelihood=-(result.value - 0.5 * l2 * float((w * w).sum())),
+        seconds=time.perf_counter() - started,
+        iterations=result.iterations,
     )

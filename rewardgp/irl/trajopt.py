@@ -8,7 +8,11 @@ optimal under the true reward minus the true reward of paths optimised under the
 from the same start states.
 
 All trajectories of a call are optimised together by the shared L-BFGS minimiser on the sum of
-their (independent) objectives, which costs one batched rollout per evaluation.
+their (independent) objectives, which costs one batched rollout per evaluation. Where the
+dynamics chain many steps (a double integrator behind a steering angle, as when driving) L-BFGS
+approaches the optimum slowly and leaves gradients the Laplace likelihood would read as noise;
+a few damped Newton steps (:func:`newton_polish`), which reuse IOC's structured solve for
+``H^-1 g``, then make the examples stationary.
 """
 
 from __future__ import annotations
@@ -18,7 +22,16 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from rewardgp.irl.ioc import ControlTask, StageReward, Trajectories
+from rewardgp.irl.ioc import (
+    ControlTask,
+    StageReward,
+    Trajectories,
+    action_gradient,
+    input_derivatives,
+    laplace_terms,
+    linearize,
+    stage_derivatives,
+)
 from rewardgp.optim import Interval, minimize
 
 
@@ -37,6 +50,7 @@ def optimize_controls(
     max_iter: int = 1000,
     tolerance_grad: float = 1e-9,
     bounded: bool = True,
+    newton_steps: int | None = None,
 ) -> Tensor:
     """Locally maximise the summed reward over each action sequence, from ``init_controls``.
 
@@ -49,6 +63,8 @@ def optimize_controls(
         max_iter: L-BFGS iterations.
         tolerance_grad: Stop when every gradient entry is below this.
         bounded: Keep controls inside the task's ``control_bound`` (if any) by a box transform.
+        newton_steps: Damped Newton steps after L-BFGS (:func:`newton_polish`); by default the
+            task's ``newton_steps`` attribute, or none. Not used with a control bound.
 
     Returns:
         ``N x T x d_u`` optimised controls (detached).
@@ -69,7 +85,66 @@ def optimize_controls(
         tolerance_change=1e-15,
         history_size=50,
     )
-    return result.params["u"]
+    controls = result.params["u"]
+    steps = getattr(task, "newton_steps", 0) if newton_steps is None else newton_steps
+    if steps and bound is None:
+        controls = newton_polish(task, reward, Trajectories(starts, controls), steps=steps).controls
+    return controls
+
+
+def newton_polish(
+    task: ControlTask, reward: StageReward, trajectories: Trajectories, *, steps: int = 10, tolerance: float = 1e-9
+) -> Trajectories:
+    """Damped Newton steps ``u <- u - a H^-1 g`` on each trajectory's return, for stationarity.
+
+    ``H^-1 g`` comes from :func:`rewardgp.irl.ioc.laplace_terms` (``H`` as IOC forms it, the
+    dynamics' second derivative left out, so near a maximum this is Gauss-Newton). Each
+    trajectory tries ``a = 1, 1/2, 1/4, 1/8`` and keeps the first that raises its return. A
+    Levenberg-Marquardt term ``-lambda I`` in ``H`` grows tenfold for a trajectory until ``-H`` is
+    positive definite, and after a step that found no improvement; it shrinks tenfold after one
+    that did. A trajectory never gets worse.
+
+    Args:
+        task: The dynamics and reward inputs.
+        reward: The reward to maximise.
+        trajectories: Where to start (e.g. what L-BFGS found).
+        steps: Newton steps at most.
+        tolerance: Stop when every gradient entry is below this.
+    """
+    starts, u = trajectories.starts.detach(), trajectories.controls.detach().clone()
+    N = u.shape[0]
+    damping = torch.zeros(N, dtype=u.dtype, device=u.device)
+    with torch.no_grad():
+        current = reward.returns(task, Trajectories(starts, u))
+    for _ in range(steps):
+        here = Trajectories(starts, u)
+        lin = linearize(task, here)
+        with torch.no_grad():
+            states = task.rollout(starts, u)
+        stage = stage_derivatives(reward, input_derivatives(task, states), u, create_graph=False)
+        if float(action_gradient(stage, lin).abs().max()) <= tolerance:
+            break
+        # Raise the damping where -H + damping I is not positive definite until it is.
+        floor = 1e-6 * stage.huu.diagonal(dim1=-2, dim2=-1).abs().mean((1, 2)).clamp_min(1e-12)
+        for _ in range(30):
+            terms = laplace_terms(stage, lin, dummy=damping, solve=True)
+            if bool(terms.feasible.all()):
+                break
+            damping = torch.where(terms.feasible, damping, torch.maximum(10.0 * damping, floor))
+        h = torch.where(terms.feasible[:, None, None], terms.h, torch.zeros_like(terms.h))
+        improved = torch.zeros(N, dtype=torch.bool, device=u.device)
+        new_u = u.clone()
+        for a in (1.0, 0.5, 0.25, 0.125):
+            candidate = u - a * h
+            with torch.no_grad():
+                value = reward.returns(task, Trajectories(starts, candidate))
+            better = terms.feasible & ~improved & (value > current)
+            new_u[better] = candidate[better]
+            current = torch.where(better, value, current)
+            improved |= better
+        u = new_u
+        damping = torch.where(improved, damping / 10.0, torch.maximum(10.0 * damping, floor))
+    return Trajectories(starts, u)
 
 
 def best_of_starts(

@@ -9,7 +9,7 @@ the squared control. Controls are bounded by 0.6 in each coordinate.
 The linear learner gets a 5 x 5 grid of the same Gaussian bumps (centres at 0.1, 0.3, ..., 0.9 of
 the side); the GP learner gets the position itself. The task knows nothing of learners
 (DESIGN.md): it gives dynamics, reward inputs, features, the true reward, and a discretised MDP
-for the tabular baseline.
+for the tabular baseline (:meth:`Plane.discretize`).
 """
 
 from __future__ import annotations
@@ -19,6 +19,8 @@ from dataclasses import dataclass
 
 import torch
 from torch import Tensor
+
+from rewardgp.irl.mdp import TabularMDP
 
 
 def gaussian_bumps(points: Tensor, centres: Tensor, width: float) -> Tensor:
@@ -138,3 +140,72 @@ class Plane:
         bounds (at 0.9 of them, strictly inside for the box transform)."""
         u = torch.rand(n, self.horizon, 2, generator=generator, dtype=self.dtype) * 2.0 - 1.0
         return 0.9 * self.control_bound * u
+
+    # -- the discretised plane for the tabular baseline ----------------------------------------
+
+    def discretize(self, *, cells: int = 30, action_cells: int = 7) -> DiscretePlane:
+        """The plane as a finite-horizon tabular MDP, as the reference code's ``discretizemdp``.
+
+        States are the centres of ``cells x cells`` square cells, actions a ``action_cells x
+        action_cells`` grid over the control box; the successor of ``(s, a)`` is ``s + a`` (kept
+        on the square), shared among its four surrounding centres by bilinear weights. The
+        features of ``(s, a)`` are the state features at ``s + a`` and the control features of
+        ``a`` (the reward of a step is read at the state it reaches).
+        """
+        if cells < 2 or action_cells < 2:
+            raise ValueError(f"cells and action_cells must be >= 2; got {cells} and {action_cells}")
+        ticks = (torch.arange(cells, dtype=self.dtype) + 0.5) * (self.size / cells)
+        states = torch.stack(torch.meshgrid(ticks, ticks, indexing="xy"), -1).reshape(-1, 2)
+        a_ticks = torch.linspace(-self.control_bound, self.control_bound, action_cells, dtype=self.dtype)
+        actions = torch.stack(torch.meshgrid(a_ticks, a_ticks, indexing="xy"), -1).reshape(-1, 2)
+        nxt = (states[:, None, :] + actions[None, :, :]).clamp(float(ticks[0]), float(ticks[-1]))
+        index, weight = _bilinear(nxt, ticks)
+        mdp = TabularMDP(successors=index, probabilities=weight, discount=1.0)
+        features = torch.cat([self.state_features(nxt), self.control_features(actions).expand(len(states), -1, -1)], -1)
+        return DiscretePlane(
+            mdp=mdp, states=states, actions=actions, ticks=ticks, action_ticks=a_ticks, features=features
+        )
+
+
+def _bilinear(points: Tensor, ticks: Tensor) -> tuple[Tensor, Tensor]:
+    """Indices ``... x 4`` (into the ``x``-fastest grid over ``ticks x ticks``) and bilinear weights
+    ``... x 4`` of ``... x 2`` points (clamped onto the grid)."""
+    n = ticks.shape[0]
+    step = ticks[1] - ticks[0]
+    rel = ((points - ticks[0]) / step).clamp(0.0, n - 1.0)
+    low = rel.floor().clamp(max=n - 2).long()
+    frac = rel - low
+    ix, iy = low[..., 0], low[..., 1]
+    fx, fy = frac[..., 0], frac[..., 1]
+    index = torch.stack([iy * n + ix, iy * n + ix + 1, (iy + 1) * n + ix, (iy + 1) * n + ix + 1], -1)
+    weight = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], -1)
+    return index, weight
+
+
+@dataclass(frozen=True)
+class DiscretePlane:
+    """The plane discretised (:meth:`Plane.discretize`).
+
+    Attributes:
+        mdp: ``S = cells^2`` states, ``A = action_cells^2`` actions, four successors, discount 1.
+        states: ``S x 2`` cell centres (``x`` fastest).
+        actions: ``A x 2`` controls.
+        ticks: ``cells`` centre coordinates along each axis.
+        action_ticks: ``action_cells`` control values along each axis.
+        features: ``S x A x (F + F_c)``: state features at the successor, then control features.
+    """
+
+    mdp: TabularMDP
+    states: Tensor
+    actions: Tensor
+    ticks: Tensor
+    action_ticks: Tensor
+    features: Tensor
+
+    def state_weights(self, points: Tensor) -> tuple[Tensor, Tensor]:
+        """Bilinear state indices and weights (``... x 4`` each) of ``... x 2`` positions."""
+        return _bilinear(points, self.ticks)
+
+    def action_weights(self, controls: Tensor) -> tuple[Tensor, Tensor]:
+        """Bilinear action indices and weights (``... x 4`` each) of ``... x 2`` controls."""
+        return _bilinear(controls, self.action_ticks)

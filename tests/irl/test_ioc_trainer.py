@@ -1,0 +1,37 @@
+"""The continuous IOC trainer writes its run directory (tiny settings)."""
+
+import json
+
+import pytest
+
+from trainers.ioc import IOCConfig, run
+
+
+def test_trainer_writes_summary_figure_and_events(tmp_path):
+    cfg = IOCConfig(demos=3, test_starts=3, restarts=2, max_iter=30, run_dir=str(tmp_path / "run"))
+    summary = run(cfg)
+    saved = json.loads((tmp_path / "run" / "summary.json").read_text())
+    for key in (
+        "task",
+        "reward",
+        "links",
+        "demos",
+        "optimal",
+        "seed",
+        "reward_loss_train",
+        "reward_loss_test",
+        "optimal_true_return_train",
+        "optimal_true_return_test",
+        "fit_seconds",
+    ):
+        assert key in saved
+    assert saved["reward_loss_test"] == pytest.approx(summary["reward_loss_test"])
+    assert (tmp_path / "run" / "reward.png").stat().st_size > 0
+    assert any((tmp_path / "run" / "tb").iterdir())
+
+
+def test_config_rejects_unknown_choices():
+    with pytest.raises(ValueError, match="task"):
+        IOCConfig(task="moon")
+    with pytest.raises(ValueError, match="optimal"):
+        IOCConfig(optimal="sometimes")
