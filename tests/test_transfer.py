@@ -72,17 +72,26 @@ def source_model(tmp_path_factory):
 def test_transfer_with_zero_ratings_beats_the_initial_policy(source_model):
     task = GraspTask("cylinder_medium")  # another shape and size
     config = ActiveConfig(eval_rollouts=60, max_queries_per_iteration=0)
-    learner = ActiveRewardLearner(task, None, config, seed=5, reward_model=source_model)  # no rater at all
-    before = learner.evaluate()
-    for _ in range(8):
-        learner.step()
-    after = learner.evaluate()
-    assert learner.num_queries == 0 and learner.model is source_model
-    # The initial policy's mean grasp fails on the cylinder too. The same loop on a model
-    # fitted to the same outcomes with shuffled ratings ended at 0.5-1.7 on three objects
-    # (below their initial policies); with the transferred model at 6.2-7.6.
-    assert before < 2.5
+
+    def learn(model):
+        learner = ActiveRewardLearner(task, None, config, seed=5, reward_model=model)  # no rater at all
+        before = learner.evaluate()
+        for _ in range(8):
+            learner.step()
+        assert learner.num_queries == 0 and learner.model is model
+        return before, learner.evaluate()
+
+    before, after = learn(source_model)
+    # Controls: the same outcomes with their ratings shuffled. The source's ratings are mostly
+    # of good grasps (UCB asks about them), so a shuffle sometimes still points the right way
+    # (here 0.5-7.9 over five shuffles); on average it does not.
+    controls = []
+    for k in range(5):
+        order = torch.randperm(source_model.ratings.numel(), generator=torch.Generator().manual_seed(k))
+        controls.append(learn(RewardGP(source_model.outcomes, source_model.ratings[order]).fit())[1])
+    assert before < 2.5  # the initial policy's mean grasp fails on the cylinder too
     assert after > 6.0, (before, after)
+    assert after > sum(controls) / len(controls) + 2.0, (after, controls)
 
 
 def test_new_ratings_are_added_to_the_transferred_ones_and_resume_exactly(source_model):

@@ -95,6 +95,8 @@ PAD_HALF = (0.012, 0.006, 0.02)
 OPEN_HALF_GAP = 0.06
 FINGER_TRAVEL = 0.058
 FINGER_LENGTH = 0.09
+PAD_FRICTION = 1.0
+GRAVITY = 9.81
 
 
 @dataclass(frozen=True)
@@ -239,12 +241,12 @@ class GraspTask(EpisodicTask):
 
     Initial policy: no offset, yaw 0 whatever the object's yaw, a grasp high on the object
     (the pads' centre at :attr:`initial_height_fraction` of its top, so they catch only its
-    upper edge) and a closing force too weak to hold the objects through the shake
-    (0.5 N); its mean grasp fails on every object but the smallest cylinder and sphere.
-    Exploration: 1.5 cm in the offsets and the height, 0.3 rad in yaw and 1.5 N in force, so
-    that a few of the first rollouts hold the object (15-30 % on the medium objects). A learner
-    has to move the mean (lower, firmer, turned with the object); shrinking the exploration
-    alone gains nothing.
+    upper edge) and a closing force that just balances the object's weight on the pads'
+    friction (``m g / 2 mu``: it may lift the object but loses it in the shake); its mean grasp
+    fails on every object (quality 0.1-1.0). Exploration: 1.5 cm in the offsets and the height,
+    0.3 rad in yaw and 1.5 N in force, so that some of the first rollouts hold the object
+    (mean initial quality 0.9-2.2). A learner has to move the mean (lower, firmer, turned with
+    the object); shrinking the exploration alone gains little.
 
     Context features: ``phi(s) = (1, s_yaw / yaw_range)``. The approach offset is relative
     to the object's position, and the table is the same everywhere, so the object's position
@@ -281,7 +283,7 @@ class GraspTask(EpisodicTask):
         max_force: float = 15.0,
         record_every: int = 2,
         threads: int = 1,
-        initial_height_fraction: float = 0.9,
+        initial_height_fraction: float = 0.85,
         dtype: torch.dtype = torch.float64,
         device: torch.device | str | None = None,
     ):
@@ -363,7 +365,10 @@ class GraspTask(EpisodicTask):
         # each finger: a link from the palm down to its pad, set back 5 mm behind the pad's face
         link_y, link_half = pad_y + 0.004, (FINGER_LENGTH - pz) / 2
         link = f'type="box" size="0.008 0.005 {link_half!r}" mass="0.02" rgba="0.4 0.4 0.42 1"'
-        pad = f'type="box" size="{px!r} {py!r} {pz!r}" mass="0.05" friction="1.0 0.005 0.0001" rgba="0.75 0.3 0.3 1"'
+        pad = (
+            f'type="box" size="{px!r} {py!r} {pz!r}" mass="0.05" friction="{PAD_FRICTION!r} 0.005 0.0001"'
+            ' rgba="0.75 0.3 0.3 1"'
+        )
         site = f'type="box" size="{px + 0.001!r} {py + 0.002!r} {pz + 0.001!r}" rgba="0 0 0 0"'
         return f"""<mujoco model="grasp_{self.object.shape}">
   <compiler angle="radian" autolimits="true"/>
@@ -452,7 +457,7 @@ class GraspTask(EpisodicTask):
         """``(W0, Sigma0)``: ``5 x 2`` mean weights and a diagonal ``5 x 5`` covariance (class docstring)."""
         W0 = torch.zeros(self.parameter_dim, 2, dtype=self.dtype, device=self.device)
         W0[3, 0] = self.initial_height_fraction * self.object.top
-        W0[4, 0] = 0.5
+        W0[4, 0] = self.object.mass * GRAVITY / (2 * PAD_FRICTION)  # balances the weight, no more
         std = torch.tensor([0.015, 0.015, 0.3, 0.015, 1.5], dtype=self.dtype, device=self.device)
         return W0, torch.diag(std**2)
 

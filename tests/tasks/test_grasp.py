@@ -152,10 +152,10 @@ def test_a_short_learning_run_improves_the_grasp():
     for _ in range(10):
         learner.step()
     after = learner.evaluate()
-    # The initial policy grasps the box's upper edge with too weak a force (its mean grasp
-    # scores about 0.1). The same loop rated with uniform noise instead (a learner that
-    # cannot learn) ended at 0.1-0.9 on seeds 0-2; rated by the expert it ends near 8 here
-    # with about a dozen ratings.
+    # The initial policy grasps the box's upper edge with just the force that balances its
+    # weight (its mean grasp scores 0.3). The same loop rated with uniform noise instead (a
+    # learner that cannot learn) ended at 0.1-3.2 on seeds 0-2; rated by the expert it ends
+    # near 7.7 here with about a dozen ratings.
     assert before < 2.0
     assert after > 6.0, (before, after)
     assert learner.num_queries < 10 * 30 / 4
