@@ -64,7 +64,8 @@ class ActiveConfig:
         entropy_bound: Largest entropy loss per update (nats), or ``None``.
         ard: One GP lengthscale per outcome dimension.
         refit_limit: Above this many ratings the GP keeps its hyperparameters and is only
-            conditioned on the new ratings (the ``all`` baseline rates thousands of rollouts).
+            conditioned on the new ratings, a rank update (the ``all`` baseline rates
+            thousands of rollouts).
         eval_rollouts: Fresh rollouts per evaluation of the true return.
     """
 
@@ -266,8 +267,15 @@ class ActiveRewardLearner:
         # The model is a function of (ratings, previous hyperparameters), so a resumed run
         # rebuilds exactly the same one.
         if outcomes.shape[0] > self.config.refit_limit:
-            self.model = self.model.with_data(outcomes, ratings)
-            self.model.eval()
+            seen = self.model.outcomes.shape[0]
+            if torch.equal(outcomes[:seen], self.model.outcomes) and torch.equal(ratings[:seen], self.model.ratings):
+                # Condition on the new ratings only: a rank update of the cached solves.
+                self.model = (
+                    self.model.add_ratings(outcomes[seen:], ratings[seen:]) if seen < len(ratings) else self.model
+                )
+            else:
+                self.model = self.model.with_data(outcomes, ratings)
+                self.model.eval()
         else:
             self.model = self.model.refit(outcomes, ratings)
 

@@ -22,6 +22,8 @@ from botorch.exceptions.warnings import NumericsWarning
 from botorch.models.model import Model
 from torch import Tensor
 
+from rewardgp.models.gp import exact_solves
+
 #: Builds an acquisition function from a model and the incumbent value ``best_f``.
 AcquisitionFactory = Callable[[Model, Tensor], AcquisitionFunction]
 
@@ -78,7 +80,7 @@ def incumbent(model: Model, rated_outcomes: Tensor) -> Tensor:
 def evaluate_on(acquisition: AcquisitionFunction, outcomes: Tensor, *, chunk: int = 4096) -> Tensor:
     """The acquisition's value at each of ``m x d`` outcomes (``q = 1``); returns ``m``."""
     values = []
-    with torch.no_grad():
+    with torch.no_grad(), exact_solves():
         for start in range(0, outcomes.shape[0], chunk):
             values.append(acquisition(outcomes[start : start + chunk].unsqueeze(-2)))
     return torch.cat(values)

@@ -10,6 +10,7 @@ import copy
 from dataclasses import dataclass
 from typing import Any
 
+import gpytorch
 import torch
 from botorch.fit import fit_gpytorch_mll
 from botorch.models import SingleTaskGP
@@ -24,6 +25,16 @@ from torch import Tensor
 
 from rewardgp._checks import as_tensor, check_finite, check_like, check_nonempty, check_same_length
 from rewardgp.models.kernels import squared_exponential
+
+#: Up to this many ratings GPyTorch solves by Cholesky (its default, 800, switches to
+#: conjugate gradients and Lanczos, which took minutes and 11 GB per prediction at 3,000
+#: ratings here, where a Cholesky factor takes 72 MB).
+MAX_CHOLESKY_SIZE = 20_000
+
+
+def exact_solves() -> gpytorch.settings.max_cholesky_size:
+    """A context in which GPyTorch uses exact Cholesky solves up to :data:`MAX_CHOLESKY_SIZE`."""
+    return gpytorch.settings.max_cholesky_size(MAX_CHOLESKY_SIZE)
 
 
 @dataclass(frozen=True)
@@ -153,7 +164,7 @@ class RewardGP(SingleTaskGP):
         mll = ExactMarginalLogLikelihood(self.likelihood, self)
         # BoTorch retries a failed fit from random starts drawn from the global generator;
         # a fixed private stream keeps the fit a function of the data alone.
-        with torch.random.fork_rng():
+        with torch.random.fork_rng(), exact_solves():
             torch.manual_seed(0)
             fit_gpytorch_mll(mll, **kwargs)
         self.eval()
@@ -163,7 +174,7 @@ class RewardGP(SingleTaskGP):
         """The (per-datum) exact log marginal likelihood plus log priors at the current hyperparameters."""
         mll = ExactMarginalLogLikelihood(self.likelihood, self)
         self.train()
-        with torch.no_grad():
+        with torch.no_grad(), exact_solves():
             value = mll(self(*self.train_inputs), self.train_targets)
         self.eval()
         return float(value)
@@ -214,9 +225,9 @@ class RewardGP(SingleTaskGP):
         """
         outcomes = self.check_outcomes("outcomes", outcomes)
         self.eval()
-        with torch.no_grad():
+        with torch.no_grad(), exact_solves():
             posterior = self.posterior(outcomes)
-        return posterior.mean.squeeze(-1), posterior.variance.clamp_min(0.0).sqrt().squeeze(-1)
+            return posterior.mean.squeeze(-1), posterior.variance.clamp_min(0.0).sqrt().squeeze(-1)
 
     @property
     def noise_std(self) -> Tensor:
