@@ -1,4 +1,4 @@
-"""Helpers the benchmarks share: thread setting and median timing."""
+"""Helpers the benchmarks share: thread setting, median timing, slim result files."""
 
 from __future__ import annotations
 
@@ -6,6 +6,7 @@ import os
 import statistics
 import time
 from collections.abc import Callable
+from typing import Any
 
 
 def set_threads(n: int = 1) -> None:
@@ -26,3 +27,25 @@ def median_time(fn: Callable[[], object], *, repeats: int = 5, warmup: int = 1) 
         fn()
         times.append(time.perf_counter() - start)
     return statistics.median(times), times
+
+
+HISTORY_KEYS = ("iteration", "queries", "true_return", "predicted_return", "noise_std")
+
+
+def slim(payload: Any, keys: tuple[str, ...] = HISTORY_KEYS) -> Any:
+    """``payload`` with every run's per-iteration ``history`` cut to ``keys``.
+
+    The full histories (REPS eta and KL, entropies, hyperparameters) stay in each run's
+    directory (``history.json``, TensorBoard); the committed results keep what the tables
+    and figures are drawn from.
+    """
+    if isinstance(payload, dict):
+        return {
+            k: [{f: h[f] for f in keys if f in h} for h in v]
+            if k == "history" and isinstance(v, list)
+            else slim(v, keys)
+            for k, v in payload.items()
+        }
+    if isinstance(payload, list):
+        return [slim(v, keys) for v in payload]
+    return payload

@@ -29,7 +29,7 @@ from typing import Any
 
 import torch
 
-from benchmarks._common import set_threads
+from benchmarks._common import set_threads, slim
 from rewardgp.active import ActiveConfig, ActiveRewardLearner
 from rewardgp.experiment import ratings_to_close, run_learner
 from rewardgp.policy import LinearGaussianPolicy
@@ -164,7 +164,7 @@ def format_table(table: list[dict[str, Any]], title: str) -> str:
 def save(section: str, text: str, payload: Any) -> None:
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / f"active_reward_{section}.txt").write_text(text + "\n")
-    (RESULTS / f"active_reward_{section}.json").write_text(json.dumps(payload, indent=1, default=str))
+    (RESULTS / f"active_reward_{section}.json").write_text(json.dumps(slim(payload), indent=1, default=str))
     print(text)
 
 

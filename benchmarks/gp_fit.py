@@ -2,8 +2,10 @@
 
 Two peers, both fitted with ``fit_gpytorch_mll`` on the same d = 4 data:
 - ``SingleTaskGP`` as BoTorch builds it by default (its own kernel and priors),
-- ``SingleTaskGP`` given RewardGP's kernel, likelihood and transforms, which isolates what
-  the RewardGP class itself adds.
+- ``SingleTaskGP`` given RewardGP's kernel, likelihood, priors and transforms, which isolates
+  what the RewardGP class itself adds (its fixed-seed fit and exact Cholesky solves).
+
+The table is printed and written to ``benchmarks/results/gp_fit.txt``.
 
 Usage: ``python -m benchmarks.gp_fit [--repeats 5] [--threads 1]``
 """
@@ -11,6 +13,7 @@ Usage: ``python -m benchmarks.gp_fit [--repeats 5] [--threads 1]``
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 import torch
 from botorch.fit import fit_gpytorch_mll
@@ -20,6 +23,7 @@ from botorch.models.transforms.outcome import Standardize
 from gpytorch.constraints import GreaterThan
 from gpytorch.likelihoods import GaussianLikelihood
 from gpytorch.mlls import ExactMarginalLogLikelihood
+from gpytorch.priors import LogNormalPrior
 
 from benchmarks._common import median_time, set_threads
 from rewardgp.models import RewardGP, squared_exponential
@@ -45,13 +49,13 @@ def fit_botorch_default(x, y):
 
 
 def fit_botorch_same_kernel(x, y):
-    likelihood = GaussianLikelihood(noise_constraint=GreaterThan(1e-6))
+    likelihood = GaussianLikelihood(noise_constraint=GreaterThan(1e-6), noise_prior=LogNormalPrior(loc=-4.0, scale=1.0))
     likelihood.noise = 0.1
     model = SingleTaskGP(
         x,
         y.unsqueeze(-1),
         likelihood=likelihood,
-        covar_module=squared_exponential(x.shape[-1]),
+        covar_module=squared_exponential(x.shape[-1], lengthscale_prior=True),
         input_transform=Normalize(d=x.shape[-1]),
         outcome_transform=Standardize(m=1),
     )
@@ -66,17 +70,21 @@ def main() -> None:
     parser.add_argument("--sizes", type=int, nargs="+", default=[15, 100, 1000])
     args = parser.parse_args()
     set_threads(args.threads)
-    print(f"fit time, median of {args.repeats} (threads={args.threads}), d = 4, float64")
-    header = f"{'n':>6} {'RewardGP s':>11} {'STGP same-kernel s':>19} {'ratio':>6} {'STGP default s':>15} {'ratio':>6}"
-    print(header)
-    print("-" * len(header))
+    lines = [f"fit time, median of {args.repeats} (threads={args.threads}), d = 4, float64; ratio = RewardGP / peer"]
+    lines.append(
+        f"{'n':>6} {'RewardGP s':>11} {'STGP same-kernel s':>19} {'ratio':>6} {'STGP default s':>15} {'ratio':>6}"
+    )
+    lines.append("-" * len(lines[-1]))
+    print("\n".join(lines), flush=True)
     for n in args.sizes:
         x, y = data(n)
         repeats = args.repeats if n <= 100 else max(3, args.repeats // 2)
         ours, _ = median_time(lambda x=x, y=y: fit_reward_gp(x, y), repeats=repeats)
         same, _ = median_time(lambda x=x, y=y: fit_botorch_same_kernel(x, y), repeats=repeats)
         default, _ = median_time(lambda x=x, y=y: fit_botorch_default(x, y), repeats=repeats)
-        print(f"{n:>6} {ours:>11.4f} {same:>19.4f} {ours / same:>6.2f} {default:>15.4f} {ours / default:>6.2f}")
+        lines.append(f"{n:>6} {ours:>11.4f} {same:>19.4f} {ours / same:>6.2f} {default:>15.4f} {ours / default:>6.2f}")
+        print(lines[-1], flush=True)
+    (Path(__file__).parent / "results" / "gp_fit.txt").write_text("\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":

@@ -33,7 +33,7 @@ from typing import Any
 
 import torch
 
-from benchmarks._common import median_time, set_threads
+from benchmarks._common import median_time, set_threads, slim
 from benchmarks.active_reward import format_table, mean_se, summarise
 from rewardgp.active import ActiveConfig, ActiveRewardLearner
 from rewardgp.experiment import ratings_to_close, run_learner
@@ -136,7 +136,7 @@ def run_all(jobs: list[tuple], workers: int, attempts: int = 3) -> list[dict[str
 def save(section: str, text: str, payload: Any) -> None:
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / f"robot_tasks_{section}.txt").write_text(text + "\n")
-    (RESULTS / f"robot_tasks_{section}.json").write_text(json.dumps(payload, indent=1, default=str))
+    (RESULTS / f"robot_tasks_{section}.json").write_text(json.dumps(slim(payload), indent=1, default=str))
     print(text)
 
 
