@@ -17,6 +17,7 @@ test to the best k of the acquisition instead of the argmax alone;
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -25,6 +26,7 @@ from botorch.acquisition import AcquisitionFunction
 from torch import Tensor
 
 from rewardgp.acquisition import (
+    AcquisitionFactory,
     ExpectedPolicyDivergence,
     GPHedge,
     OutcomeLibrary,
@@ -37,7 +39,7 @@ from rewardgp.policy import EpisodicREPS, LinearGaussianPolicy, mixture_log_impo
 from rewardgp.raters.store import RatingStore
 from rewardgp.tasks.base import EpisodicTask, Rollouts
 
-ACQUISITION_CHOICES = ("pi", "ei", "ucb", "hedge", "epd", "random", "all", "oracle")
+ACQUISITION_CHOICES = ("pi", "ei", "ucb", "hedge", "epd", "random", "all", "oracle", "custom")
 CANDIDATE_CHOICES = ("all", "current")
 
 
@@ -47,8 +49,8 @@ class ActiveConfig:
 
     Attributes:
         acquisition: ``pi``, ``ei``, ``ucb``, ``hedge``, ``epd``, ``random`` (a random
-            nominee, same lambda rule), ``all`` (rate every rollout) or ``oracle`` (REPS on
-            the true reward, no ratings).
+            nominee, same lambda rule), ``all`` (rate every rollout), ``oracle`` (REPS on
+            the true reward, no ratings) or ``custom`` (the learner's ``acquisition_factory``).
         threshold: lambda: ask only if sigma(o+)/sigma_n > lambda.
         candidates: ``"current"`` (this iteration's rollouts) or ``"all"`` (the library).
         top_k: The lambda test looks at the k best nominees, not just the argmax.
@@ -163,6 +165,13 @@ class ActiveRewardLearner:
             ``None``. Its training ratings stay in every refit, before this run's own; no
             initial ratings are asked, and with ``max_queries_per_iteration=0`` the policy
             learns from it alone. A resumed learner must be given the same model.
+        acquisition_factory: With ``config.acquisition="custom"``: your own acquisition,
+            ``(model, best_f) -> AcquisitionFunction`` (any BoTorch acquisition function over
+            ``b x 1 x d`` outcomes), e.g. ``lambda m, f: qUpperConfidenceBound(m, beta=4.0)``.
+        model_factory: ``(outcomes, ratings) -> RewardGP`` for the first reward model, e.g.
+            with your own GPyTorch kernel (``RewardGP(o, r, covar_module=...)``) or a
+            :class:`~rewardgp.models.DeepKernelRewardGP`; refits keep its configuration
+            (:meth:`RewardGP.refit`). ``None``: the paper's squared exponential.
     """
 
     def __init__(
@@ -174,9 +183,18 @@ class ActiveRewardLearner:
         seed: int = 0,
         store: RatingStore | None = None,
         reward_model: RewardGP | None = None,
+        acquisition_factory: AcquisitionFactory | None = None,
+        model_factory: Callable[[Tensor, Tensor], RewardGP] | None = None,
     ) -> None:
         if reward_model is not None:
             _check_reward_model(reward_model, task)
+        if (config.acquisition == "custom") != (acquisition_factory is not None):
+            raise ValueError(
+                "acquisition='custom' and an acquisition_factory go together; got "
+                f"acquisition={config.acquisition!r} and acquisition_factory={acquisition_factory!r}"
+            )
+        self.acquisition_factory = acquisition_factory
+        self.model_factory = model_factory
         self.task = task
         self.rater = rater
         self.store = store
@@ -262,7 +280,10 @@ class ActiveRewardLearner:
         if outcomes.shape[0] < 2:
             return
         if self.model is None:
-            self.model = RewardGP(outcomes, ratings, ard=self.config.ard).fit()
+            if self.model_factory is not None:
+                self.model = self.model_factory(outcomes, ratings).fit()
+            else:
+                self.model = RewardGP(outcomes, ratings, ard=self.config.ard).fit()
             return
         # The model is a function of (ratings, previous hyperparameters), so a resumed run
         # rebuilds exactly the same one.
@@ -293,6 +314,8 @@ class ActiveRewardLearner:
             )
         if name == "random":
             return _RandomScores(model, self.generator)
+        if name == "custom":
+            return self.acquisition_factory(model, best)
         raise AssertionError(name)
 
     def _candidates(self) -> Tensor:

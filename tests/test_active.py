@@ -194,3 +194,49 @@ def test_via_point_learns_from_ratings_on_a_tiny_budget():
     # The initial policy scores about -10; a learner that ignores the ratings stays there.
     assert final > initial + 5.0, (initial, final)
     assert learner.num_queries <= 40
+
+
+def test_a_custom_acquisition_and_kernel_plug_in():
+    from botorch.acquisition import ProbabilityOfImprovement
+    from gpytorch.kernels import MaternKernel, ScaleKernel
+
+    from rewardgp.models import RewardGP
+
+    task = ToyTask()
+    named = ActiveRewardLearner(task, NoisyRater(task), config(acquisition="pi"), seed=3)
+    seen = []
+
+    def my_pi(model, best_f):
+        seen.append(float(best_f))
+        return ProbabilityOfImprovement(model, best_f=best_f)
+
+    custom = ActiveRewardLearner(
+        task, NoisyRater(task), config(acquisition="custom"), seed=3, acquisition_factory=my_pi
+    )
+    for _ in range(3):
+        named.step()
+        custom.step()
+    # The same acquisition through the hook asks the same questions, in the same order.
+    assert seen and [r.rollout_id for r in custom.ratings] == [r.rollout_id for r in named.ratings]
+    assert torch.equal(custom.policy.weights, named.policy.weights)
+
+    matern = ActiveRewardLearner(
+        task,
+        NoisyRater(task),
+        config(),
+        seed=3,
+        model_factory=lambda o, r: RewardGP(o, r, covar_module=ScaleKernel(MaternKernel(nu=2.5))),
+    )
+    for _ in range(2):
+        matern.step()
+    # Refits keep the given kernel.
+    assert isinstance(matern.model.covar_module.base_kernel, MaternKernel)
+    assert matern.model.outcomes.shape[0] == matern.num_queries
+
+
+def test_custom_acquisition_needs_its_factory():
+    task = ToyTask()
+    with pytest.raises(ValueError, match="acquisition_factory"):
+        ActiveRewardLearner(task, NoisyRater(task), config(acquisition="custom"))
+    with pytest.raises(ValueError, match="acquisition_factory"):
+        ActiveRewardLearner(task, NoisyRater(task), config(), acquisition_factory=lambda m, f: None)

@@ -539,7 +539,7 @@ class GraspTask(EpisodicTask):
         Not differentiable (MuJoCo's contact physics); the outputs are detached.
 
         Returns:
-            :class:`Rollouts` with ``n x 6`` outcomes (:data:`OUTCOME_NAMES`) and ``paths``
+            :class:`Rollouts` with ``n x 7`` outcomes (:data:`OUTCOME_NAMES`) and ``paths``
             the ``n x T x 15`` recorded state every :attr:`record_every` steps
             (:data:`PATH_NAMES`; ``T = steps / record_every + 1``).
         """
