@@ -5,7 +5,8 @@ linear reward (25 bump features, at the true weights), the time of the log-likel
 
 - ``structured``: :class:`rewardgp.irl.ioc.Likelihood` (the Riccati recursion, autograd through
   it); its one-time precomputation (the end effector's Jacobian and Hessian by
-  pytorch-kinematics, per example) is timed separately as ``precompute``;
+  pytorch-kinematics, per example) is timed separately as ``precompute`` (median of
+  ``--repeats`` constructions: a single one was too noisy on shared cores);
 - ``dense algebra``: the same stage derivatives assembled into the full ``T d_u x T d_u``
   Hessian ``J^T H_x J + H_u`` (:func:`rewardgp.irl.ioc.dense_action_hessian`), Cholesky, autograd
   (the reference code's path for nonlinear dynamics);
@@ -16,7 +17,8 @@ linear reward (25 bump features, at the true weights), the time of the log-likel
   ``--dense-max-T``.
 
 Every value and gradient is checked against the structured one in the same run. Prints times
-(medians), ratios, and the slope of log time against log T.
+(medians), ratios, and the slopes of log time against log T (1 is linear, the issue's target);
+the table is also written to ``benchmarks/results/ioc_structure.txt``.
 
 Usage: ``python -m benchmarks.ioc_structure [--threads 1] [--repeats 5] [--dense-max-T 256]``
 """
@@ -26,6 +28,7 @@ from __future__ import annotations
 import argparse
 import math
 import time
+from pathlib import Path
 
 import torch
 
@@ -97,20 +100,24 @@ def main() -> None:
     parser.add_argument("--dense-max-T", type=int, default=256)
     args = parser.parse_args()
     set_threads(args.threads)
-    print(f"8-link arm, one example, linear reward (25 features), float64, threads={args.threads}")
-    print("value + weight gradient; structured and dense algebra: median of", args.repeats, "runs")
+    lines = [
+        f"8-link arm, one example, linear reward (25 features), float64, threads={args.threads}",
+        f"value + weight gradient; precompute, structured and dense algebra: median of {args.repeats} runs",
+    ]
     header = (
         f"{'T':>5} {'precompute s':>13} {'structured s':>13} {'dense alg. s':>13} {'ratio':>7} "
         f"{'dense autograd s':>17} {'ratio':>8} {'ratio w/ pre.':>14} {'max rel. diff':>14}"
     )
-    print(header)
-    print("-" * len(header))
+    lines += [header, "-" * len(header)]
+    print("\n".join(lines), flush=True)
     rows = []
     for T in args.horizons:
         task, demos, w = example(T)
-        started = time.perf_counter()
-        likelihood = Likelihood(task, LinearReward.for_task(task), demos)
-        precompute = time.perf_counter() - started
+        reward = LinearReward.for_task(task)
+        likelihood = Likelihood(task, reward, demos)
+        precompute, _ = median_time(
+            lambda task=task, reward=reward, demos=demos: Likelihood(task, reward, demos), repeats=args.repeats
+        )
         value, grad = structured(likelihood, w)
         t_struct, _ = median_time(lambda likelihood=likelihood, w=w: structured(likelihood, w), repeats=args.repeats)
         v_alg, g_alg = dense_algebra(likelihood, w)
@@ -125,17 +132,20 @@ def main() -> None:
             t_auto = time.perf_counter() - started
             diff = max(diff, abs(v_auto - value) / max(1.0, abs(value)))
             diff = max(diff, float((g_auto - grad).abs().max() / grad.abs().max()))
-        rows.append((T, t_struct))
-        print(
+        rows.append((T, precompute, t_struct))
+        lines.append(
             f"{T:>5} {precompute:>13.4f} {t_struct:>13.4f} {t_alg:>13.4f} {t_alg / t_struct:>7.1f} "
-            f"{t_auto:>17.3f} {t_auto / t_struct:>8.1f} {t_auto / (t_struct + precompute):>14.1f} {diff:>14.2e}",
-            flush=True,
+            f"{t_auto:>17.3f} {t_auto / t_struct:>8.1f} {t_auto / (t_struct + precompute):>14.1f} {diff:>14.2e}"
         )
+        print(lines[-1], flush=True)
     if len(rows) >= 2:
         x = torch.log(torch.tensor([r[0] for r in rows], dtype=torch.float64))
-        y = torch.log(torch.tensor([r[1] for r in rows], dtype=torch.float64))
-        slope = float(((x - x.mean()) * (y - y.mean())).sum() / ((x - x.mean()) ** 2).sum())
-        print(f"structured time ~ T^{slope:.2f} (least squares on log-log; 1 is linear)")
+        for name, column in (("precompute", 1), ("structured", 2)):
+            y = torch.log(torch.tensor([r[column] for r in rows], dtype=torch.float64))
+            slope = float(((x - x.mean()) * (y - y.mean())).sum() / ((x - x.mean()) ** 2).sum())
+            lines.append(f"{name} time ~ T^{slope:.2f} (least squares on log-log; 1 is linear)")
+            print(lines[-1], flush=True)
+    (Path(__file__).parent / "results" / "ioc_structure.txt").write_text("\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":

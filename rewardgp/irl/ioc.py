@@ -317,11 +317,13 @@ def action_gradient(stage: StageDerivatives, lin: Linearization) -> Tensor:
     """``g = J^T g_x + g_u``, ``N x T x d_u``, by one backward sweep (``J`` is never formed)."""
     N, T, d_x = stage.gx.shape
     costate = torch.zeros(N, d_x, dtype=stage.gx.dtype, device=stage.gx.device)
+    # Per-step views by unbind, not indexing, so that backward stays O(T) (as in laplace_terms).
+    gx, gu, A, B = (x.unbind(1) for x in (stage.gx, stage.gu, lin.A, lin.B))
     out = []
     for t in reversed(range(T)):
-        costate = stage.gx[:, t] + costate  # d(sum_{s>=t} r_s)/dx_t
-        out.append(stage.gu[:, t] + torch.einsum("nij,ni->nj", lin.B[:, t], costate))
-        costate = torch.einsum("nij,ni->nj", lin.A[:, t], costate)
+        costate = gx[t] + costate  # d(sum_{s>=t} r_s)/dx_t
+        out.append(gu[t] + torch.einsum("nij,ni->nj", B[t], costate))
+        costate = torch.einsum("nij,ni->nj", A[t], costate)
     return torch.stack(out[::-1], dim=1)
 
 
@@ -405,16 +407,20 @@ def laplace_terms(
     Nu = torch.zeros(N, T, d_u, a, dtype=dtype, device=device)
     Nu[..., d_x] = -gu
 
+    # One view per step by unbind: the backward of indexing ``Q[:, t]`` would allocate and add a
+    # zero gradient of the whole ``N x T x ...`` tensor at every step, ``O(T^2)`` in all.
+    Q, R, A, B, At, Bt, Nu = (x.unbind(1) for x in (Q, R, A, B, At, Bt, Nu))
+
     S = torch.zeros(N, a, a, dtype=dtype, device=device)
     diagonals, infos, gains = [], [], []
     for t in reversed(range(T)):
-        M = Q[:, t] + S
-        BtM = Bt[:, t] @ M
-        Quu = BtM @ B[:, t] + R[:, t]
-        Qux = BtM @ A[:, t] + Nu[:, t]
+        M = Q[t] + S
+        BtM = Bt[t] @ M
+        Quu = BtM @ B[t] + R[t]
+        Qux = BtM @ A[t] + Nu[t]
         L, info = torch.linalg.cholesky_ex(Quu)
         K = torch.cholesky_solve(Qux, L)
-        S = At[:, t] @ M @ A[:, t] - Qux.transpose(-1, -2) @ K
+        S = At[t] @ M @ A[t] - Qux.transpose(-1, -2) @ K
         S = 0.5 * (S + S.transpose(-1, -2))
         diagonals.append(torch.diagonal(L, dim1=-2, dim2=-1))
         infos.append(info)
@@ -433,7 +439,7 @@ def laplace_terms(
         steps = []
         for t, K in zip(range(T), reversed(gains), strict=True):
             du = -(K @ x)
-            x = A[:, t] @ x + B[:, t] @ du
+            x = A[t] @ x + B[t] @ du
             steps.append(du.squeeze(-1))
         h = -torch.stack(steps, dim=1)
     return LaplaceTerms(log_likelihood=ll, quadratic=quadratic, log_det=log_det, feasible=ok, h=h)
