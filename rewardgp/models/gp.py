@@ -273,7 +273,8 @@ class RewardGP(SingleTaskGP):
         self.eval()
         with torch.no_grad():
             self.posterior(outcomes)  # fills the caches that conditioning extends
-        new = self.condition_on_observations(outcomes, ratings.unsqueeze(-1))
+        with torch.no_grad():  # no autograd graph through the caches: it would chain every update
+            new = self.condition_on_observations(outcomes, ratings.unsqueeze(-1))
         new._outcomes, new._ratings = all_outcomes, all_ratings
         return new
 

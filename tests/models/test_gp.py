@@ -185,3 +185,25 @@ def test_same_seed_same_fit(data):
     a = RewardGP(x, y).fit().predict(x[:5])
     b = RewardGP(x, y).fit().predict(x[:5])
     assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+
+
+def _cached_tensors(model):
+    """The tensors of a conditioned model's prediction caches."""
+    strategy = model.prediction_strategy
+    found = [v for v in vars(strategy).values() if torch.is_tensor(v)]
+    for value in getattr(strategy, "_memoize_cache", {}).values():
+        found += [v for v in (value if isinstance(value, tuple) else (value,)) if torch.is_tensor(v)]
+    return found
+
+
+def test_chained_conditioning_holds_no_autograd_graph(data, generator):
+    # A loop that conditions on new ratings every iteration must not chain the caches of every
+    # earlier model through autograd (the `all` baseline grew to 12 GB at 4,000 ratings).
+    x, y = data
+    model = RewardGP(x, y).fit()
+    for _ in range(3):
+        new_x = 5 * torch.rand(4, 3, generator=generator, dtype=D64) - 2
+        model = model.add_ratings(new_x, torch.sin(new_x).sum(-1))
+        model.predict(new_x)
+    cached = _cached_tensors(model)
+    assert cached and not any(t.requires_grad for t in cached)
