@@ -19,8 +19,8 @@ Sections (``--section``; all by default):
 Reward losses are means over start states of (true return of the true-optimal path) minus (true
 return of the path optimal under the learned reward), with the relative loss
 ``sum(loss) / |sum(optimal return)|`` next to them; "train" from the examples' starts, "test"
-from 32 random starts. Results go to ``benchmarks/results/ioc.json`` (each run as it finishes)
-and the figure ``benchmarks/results/ioc.png``.
+from 32 random starts. Results go to ``benchmarks/results/ioc.json`` (each run as it finishes),
+the tables to ``ioc.txt`` and the figure to ``ioc.png``.
 
 Usage: ``python -m benchmarks.ioc [--section plane noise arm driving] [--seeds 2] [--threads 1]``
 (``--report-only`` redraws the figure and tables from the JSON).
@@ -29,6 +29,8 @@ Usage: ``python -m benchmarks.ioc [--section plane noise arm driving] [--seeds 2
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import json
 import math
 import time
@@ -294,7 +296,10 @@ def main() -> None:
     if not args.report_only:
         for section in args.section:
             run_section(section, args.seeds, rows)
-    summarise(rows)
+    with contextlib.redirect_stdout(io.StringIO()) as tables:
+        summarise(rows)
+    print(tables.getvalue(), end="")
+    (RESULTS / "ioc.txt").write_text(tables.getvalue().lstrip("\n"))
     figure(rows)
     if not args.report_only:
         print(f"\n(threads={args.threads}; {time.perf_counter() - started:.0f} s)")
