@@ -652,9 +652,22 @@ class GPReward(IOCReward):
     ``K = L L^T``, which leaves the optimum where it is and conditions L-BFGS far better), an ARD squared-exponential
     kernel ``beta exp(-1/2 (z - z')^T Lambda (z - z'))`` whose off-diagonal entries in ``K`` are
     damped by ``exp(-1/2 noise tr(Lambda))`` (the small fixed noise term of GPIRL), and the log
-    prior ``-1/2 y^T K^-1 y - 1/2 log|K| - 1/2 ||K^-1||_F^2 - sum_i log(ard_weight lambda_i + 1)``
+    prior ``-1/2 y^T K^-1 y / value_std^2 - 1/2 log|K| - 1/2 ||K^-1||_F^2 - sum_i log(ard_weight lambda_i + 1)``
     (the GP term, the penalty against high partial correlation between inducing points, and the
     sparsity prior on the inverse squared lengthscales ``lambda_i``).
+
+    The GP term is tightened by ``value_std`` because nothing else bounds the reward where the
+    examples leave it free. With the scale profiled out (:class:`Profile`) the stationarity term
+    ``s* q / 2`` pins the reward's gradient along the examples, but ``1/2 log|-H|`` rewards
+    curvature at every example state: wherever an example rests (a locally optimal path
+    stopped on the plane's flat ground) a concave bump raises it by ``O(T)`` nats, and with
+    ``value_std = 1`` the GP term charges such a bump well under one. The fit then grows
+    spurious peaks and shrinks the lengthscales (on the plane, 16 locally optimal examples,
+    seeds 0-3: relative test loss 0.44, 4.37, 0.94, 0.40, not converged after 500 iterations,
+    and worse after 3000). The gradient constraints are weighted by ``s*`` (thousands for
+    noiseless examples) and hold against the tighter prior: ``value_std = 0.03`` gave 0.22,
+    0.64, 0.12, 0.29, converged. (Putting the GP term on the unnormalised ``s* y`` instead is
+    the same with ``value_std = 1 / s*``, which collapses the reward.)
 
     The kernel is GPyTorch's (:func:`rewardgp.models.squared_exponential`); its raw (unconstrained)
     parameters are learned through ``functional_call``.
@@ -675,6 +688,8 @@ class GPReward(IOCReward):
         ard_weight: The weight inside the sparsity prior.
         init_scale: The initial whitened values are uniform on ``[0, init_scale]`` (0: a flat
             reward, where every ``-H`` is positive definite).
+        value_std: The prior standard deviation of the values ``y``, relative to ``sqrt(beta)``
+            and in units of the control cost (see above).
         learn_outputscale: Learn ``beta`` too. Off by default: the reward's amplitude against the
             control cost is already free through ``y``, and the penalty on ``K^-1`` rewards a
             larger ``beta`` without end; learned, it kept growing with the iterations and the
@@ -695,10 +710,13 @@ class GPReward(IOCReward):
         noise: float = 1e-2,
         ard_weight: float = 0.1,
         init_scale: float = 0.0,
+        value_std: float = 0.03,
         learn_outputscale: bool = False,
     ) -> None:
         inducing = as_tensor("inducing", inducing, ndim=2)
         check_finite("inducing", inducing)
+        if not value_std > 0:
+            raise ValueError(f"value_std must be positive; got {value_std}")
         super().__init__(control_features, control_dim=control_dim, dtype=inducing.dtype)
         if kernel is None:
             kernel = squared_exponential(
@@ -712,6 +730,7 @@ class GPReward(IOCReward):
         self.noise = noise
         self.ard_weight = ard_weight
         self.init_scale = init_scale
+        self.value_std = value_std
         self.learn_outputscale = learn_outputscale
 
     @classmethod
@@ -844,7 +863,7 @@ class GPReward(IOCReward):
         lengthscale, _ = self.hyperparameters(params)
         ard = torch.log(self.ard_weight * lengthscale**-2 + 1.0).sum()
         # y^T K^-1 y = v^T v in the whitened coordinates.
-        return -0.5 * (v * v).sum() - half_log_det - 0.5 * (K_inv * K_inv).sum() - ard
+        return -0.5 * (v * v).sum() / self.value_std**2 - half_log_det - 0.5 * (K_inv * K_inv).sum() - ard
 
 
 # ---------------------------------------------------------------------------------------------
