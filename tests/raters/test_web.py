@@ -85,10 +85,13 @@ def asking(tmp_path):
     store.close()
 
 
-def open_question(rater):
+def open_question(rater, *, after: int | None = None):
+    """The open question (with ``after``: the first one whose id is not ``after``)."""
+
     def get():
         status, state, _ = request(rater, "GET", "/api/state")
-        return state["question"] if status == 200 and state["status"] == "open" else None
+        question = state["question"] if status == 200 and state["status"] == "open" else None
+        return None if question is None or question["query_id"] == after else question
 
     return wait_for(get, what="an open question")
 
@@ -133,12 +136,14 @@ def test_bad_answers_are_refused_with_a_clear_error_and_change_nothing(asking):
     status, reply, _ = request(rater, "POST", "/api/answer", {"query_id": qid, "value": " 7.5"})
     assert status == 200 and reply["message"] == "Saved 7.5 for question 1."
     assert store.rating(qid).value == 7.5 and store.rating(qid).rater == "web"
+    # The learner goes on and asks its next question; once it waits for that answer the store
+    # is still, and a replayed answer to the first must change nothing.
+    second = open_question(rater, after=qid)
     after = store.snapshot()
     status, reply, _ = request(rater, "POST", "/api/answer", {"query_id": qid, "value": 7.5})  # replayed
     assert status == 409 and "closed: it was answered already" in reply["error"]
     assert store.snapshot() == after
 
-    second = open_question(rater)
     assert second["query_id"] != qid and second["number"] == 2
     status, reply, _ = request(rater, "POST", "/api/answer", {"query_id": second["query_id"], "skip": True})
     assert status == 200 and reply["message"] == "Skipped question 2."
