@@ -284,7 +284,7 @@ class PlanarArm:
             ``frames x height x width x 3`` uint8 RGB frames, ``frames = ceil(T / every)``.
         """
         os.environ.setdefault("MUJOCO_GL", "egl")
-        import mujoco
+        from rewardgp.tasks._render import render_positions
 
         q_path = self._check_q(q_path)
         if q_path.dim() == 1:
@@ -313,18 +313,5 @@ class PlanarArm:
             model.cam_fovy[camera] = float(extent)
         for i in range(k):
             model.site_pos[model.site(f"marker_{i}").id, :2] = markers[i].detach().cpu().double().numpy()
-        data = mujoco.MjData(model)
         path = q_path.detach().cpu().double().numpy()[::every]
-        frames = np.empty((path.shape[0], height, width, 3), dtype=np.uint8)
-        renderer = mujoco.Renderer(model, height=height, width=width)
-        try:
-            renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
-            for t, q in enumerate(path):
-                data.qpos[:] = q
-                mujoco.mj_forward(model, data)
-                renderer.update_scene(data, camera="top")
-                renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
-                frames[t] = renderer.render()
-        finally:
-            renderer.close()
-        return frames
+        return render_positions(model, path, camera="top", width=width, height=height)

@@ -63,6 +63,7 @@ import torch
 from torch import Tensor
 
 from rewardgp._checks import as_tensor, check_finite, check_same_length
+from rewardgp.tasks._render import render_positions
 from rewardgp.tasks.base import EpisodicTask, Rollouts
 
 OUTCOME_NAMES = ("lift", "slip", "tilt", "offset", "closed", "contact", "force")
@@ -745,16 +746,4 @@ class GraspTask(EpisodicTask):
         path = rollouts[index].paths[0].detach().cpu().double().numpy()[::every, : model.nq]
         cam = model.camera(camera).id
         model.cam_pos[cam, :2] += path[0, 0:2]  # look at the object where it stands
-        data = mujoco.MjData(model)
-        frames = np.empty((path.shape[0], height, width, 3), dtype=np.uint8)
-        renderer = mujoco.Renderer(model, height=height, width=width)
-        try:
-            for t, q in enumerate(path):
-                data.qpos[:] = q
-                mujoco.mj_forward(model, data)
-                renderer.update_scene(data, camera=camera)
-                renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
-                frames[t] = renderer.render()
-        finally:
-            renderer.close()
-        return frames
+        return render_positions(model, path, camera=camera, width=width, height=height)

@@ -39,6 +39,7 @@ import torch
 from torch import Tensor
 
 from rewardgp._checks import as_tensor, check_finite, check_same_length
+from rewardgp.tasks._render import render_positions
 from rewardgp.tasks.base import EpisodicTask, Rollouts
 
 OUTCOME_NAMES = ("highest_angle", "upright_time", "effort")
@@ -353,17 +354,5 @@ class PendulumTask(EpisodicTask):
         if not isinstance(every, int) or every < 1:
             raise ValueError(f"every must be an integer >= 1; got {every!r}")
         model = mujoco.MjModel.from_xml_string(self.mjcf(width=max(width, 640), height=max(height, 480)))
-        q = rollouts[index].paths[0, ::every, 0].detach().cpu().double().numpy()
-        data = mujoco.MjData(model)
-        frames = np.empty((q.shape[0], height, width, 3), dtype=np.uint8)
-        renderer = mujoco.Renderer(model, height=height, width=width)
-        try:
-            for t, angle in enumerate(q):
-                data.qpos[0] = angle
-                mujoco.mj_forward(model, data)
-                renderer.update_scene(data, camera="side")
-                renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
-                frames[t] = renderer.render()
-        finally:
-            renderer.close()
-        return frames
+        q = rollouts[index].paths[0, ::every, :1].detach().cpu().double().numpy()
+        return render_positions(model, q, camera="side", width=width, height=height)
