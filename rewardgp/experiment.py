@@ -10,6 +10,7 @@ as an uninterrupted one.
 from __future__ import annotations
 
 import math
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import asdict
@@ -62,7 +63,16 @@ def run_learner(
     else:
         history, initial = [], learner.evaluate()
     logger = RunLogger(run_dir, purge_step=learner.iteration if state is not None else None)
-    bar = tqdm(total=iterations, initial=learner.iteration, desc=tag, disable=not progress, dynamic_ncols=True)
+    # Redrawn in place on a terminal; in a log file (nohup, Slurm) one line every 30 s instead of hundreds.
+    interactive = getattr(sys.stderr, "isatty", lambda: False)()
+    bar = tqdm(
+        total=iterations,
+        initial=learner.iteration,
+        desc=tag,
+        disable=not progress,
+        dynamic_ncols=True,
+        mininterval=0.1 if interactive else 30.0,
+    )
     try:
         while learner.iteration < iterations:
             stats = learner.step()
@@ -89,8 +99,8 @@ def run_learner(
             atomic_save({"learner": learner.state_dict(), "history": history, "initial_true_return": initial}, path)
             if on_iteration is not None:
                 on_iteration(learner, stats)
+            bar.set_postfix(ret=f"{stats.true_return:.3f}", queries=stats.queries, refresh=False)
             bar.update(1)
-            bar.set_postfix(ret=f"{stats.true_return:.3f}", queries=stats.queries)
     finally:
         bar.close()
         logger.close()
