@@ -362,6 +362,7 @@ def test_a_person_rates_a_short_real_run_in_chromium(tmp_path, chromium):
         round_trips.append(time.perf_counter() - start)
         previous = qid
         if k == 1:  # a replayed answer, sent as the page would: refused, nothing changes
+            open_question(rater, after=int(qid))  # the learner has asked its next one and waits
             after = store.snapshot()
             reply = driver.execute_async_script(
                 "const done = arguments[arguments.length - 1];"
@@ -438,6 +439,7 @@ def test_a_stale_page_is_told_its_question_is_closed(asking, chromium):
     assert driver.find_element(By.ID, "animation").get_attribute("hidden")  # this task renders nothing
     assert "o0" in driver.find_element(By.ID, "features").get_attribute("textContent")
     assert request(rater, "POST", "/api/answer", {"query_id": q["query_id"], "value": 4})[0] == 200  # the other tab
+    open_question(rater, after=q["query_id"])  # the learner has asked its next one and waits
     before = store.snapshot()
     value = driver.find_element(By.ID, "value")
     value.clear()
