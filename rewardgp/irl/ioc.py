@@ -48,7 +48,7 @@ from gpytorch.kernels import RBFKernel, ScaleKernel
 from torch import Tensor
 from torch.func import functional_call
 
-from rewardgp._checks import as_tensor, check_finite
+from rewardgp._checks import as_tensor, check_finite, check_like
 from rewardgp.irl.mdp import TabularMDP
 from rewardgp.irl.soft_vi import soft_value_iteration_finite
 from rewardgp.models import squared_exponential
@@ -79,11 +79,7 @@ class Trajectories:
                 f"starts and controls must hold the same number of trajectories; "
                 f"got {starts.shape[0]} and {controls.shape[0]}"
             )
-        if starts.dtype != controls.dtype or starts.device != controls.device:
-            raise ValueError(
-                f"starts and controls must share dtype and device; got {starts.dtype} on {starts.device} "
-                f"and {controls.dtype} on {controls.device}"
-            )
+        check_like("controls", controls, starts, "starts")
         check_finite("starts", starts)
         check_finite("controls", controls)
         object.__setattr__(self, "starts", starts)

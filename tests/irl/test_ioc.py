@@ -316,6 +316,8 @@ def test_bad_input_raises_clear_errors():
     task = Plane(horizon=4)
     with pytest.raises(ValueError, match="same number of trajectories"):
         Trajectories(torch.zeros(2, 2, dtype=torch.float64), torch.zeros(3, 4, 2, dtype=torch.float64))
+    with pytest.raises(ValueError, match=r"controls must have the dtype of starts \(torch.float64\)"):
+        Trajectories(torch.zeros(2, 2, dtype=torch.float64), torch.zeros(2, 4, 2, dtype=torch.float32))
     with pytest.raises(ValueError, match="controls must be finite"):
         Trajectories(torch.zeros(1, 2, dtype=torch.float64), torch.full((1, 4, 2), math.nan, dtype=torch.float64))
     demos = Trajectories(torch.zeros(1, 3, dtype=torch.float64), torch.zeros(1, 4, 2, dtype=torch.float64))
