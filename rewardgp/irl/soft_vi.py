@@ -12,8 +12,9 @@ the shape decides (``... x S x A`` wins when both fit, which can only happen whe
 Discounted infinite-horizon solves iterate to a tolerance and differentiate *implicitly*:
 the backward pass solves one linear system with the policy's transition matrix at the
 fixed point instead of backpropagating through hundreds of unrolled sweeps, which gives the
-same gradient at a fraction of the time and memory. Finite-horizon solves are unrolled
-(``horizon`` sweeps) and differentiated by autograd.
+same gradient at a fraction of the time and memory. Finite-horizon solves run their
+``horizon`` sweeps into one preallocated array and differentiate by the adjoint recursion
+of the same sweeps (first derivatives only), instead of keeping an autograd graph per sweep.
 
 Two accelerations keep the iterations short, neither changing the fixed point:
 
@@ -73,13 +74,17 @@ class FiniteSoftSolution:
 
     Attributes:
         values: ``... x T x S`` soft values ``V_t``, ``t = 0..T-1`` (``V_T = 0``).
-        q_values: ``... x T x S x A``.
-        log_policy: ``... x T x S x A``.
+        log_policy: ``... x T x S x A`` ``log pi_t(a | s) = Q_t(s, a) - V_t(s)``, a strided view
+            of action-major memory (``... x T x A x S``), the layout the visitation pass reads.
     """
 
     values: Tensor
-    q_values: Tensor
     log_policy: Tensor
+
+    @property
+    def q_values(self) -> Tensor:
+        """``... x T x S x A`` soft action values ``Q_t = log pi_t + V_t``, computed on request."""
+        return self.log_policy + self.values.unsqueeze(-1)
 
     @property
     def policy(self) -> Tensor:
@@ -181,20 +186,15 @@ def soft_value_iteration_finite(mdp: TabularMDP, reward: Tensor, *, horizon: int
     """Soft value iteration over ``horizon`` steps (``V_T = 0``), any discount in ``[0, 1]``.
 
     The recurrence of imitation's ``mce_partition_fh``: ``Q_t = r + gamma P V_{t+1}``,
-    ``V_t = logsumexp_a Q_t``. Differentiated by autograd through the ``horizon`` sweeps.
+    ``V_t = logsumexp_a Q_t``. Each sweep writes its ``Q_t - V_t`` in place into one
+    preallocated ``... x T x A x S`` array, and the gradient is the adjoint recursion run
+    forward in time (see :class:`_FiniteSoftSweeps`), so neither direction keeps per-step
+    temporaries alive.
     """
     _check_horizon(horizon)
     r = state_action_reward(mdp, reward).transpose(-1, -2)  # action-major: ... x A x S
-    value = torch.zeros(r.shape[:-2] + r.shape[-1:], dtype=r.dtype, device=r.device)
-    qs, vs = [], []
-    for _ in range(horizon):
-        q = torch.add(r, mdp.expected_by_action(value), alpha=mdp.discount)
-        value = torch.logsumexp(q, -2)
-        qs.append(q)
-        vs.append(value)
-    q_values = torch.stack(qs[::-1], dim=-3).transpose(-1, -2)
-    values = torch.stack(vs[::-1], dim=-2)
-    return FiniteSoftSolution(values=values, q_values=q_values, log_policy=q_values - values.unsqueeze(-1))
+    log_policy, values = _FiniteSoftSweeps.apply(r, mdp, horizon)
+    return FiniteSoftSolution(values=values, log_policy=log_policy.transpose(-1, -2))
 
 
 def value_iteration(
@@ -318,7 +318,7 @@ def state_visitation_finite(mdp: TabularMDP, policy: Tensor, *, horizon: int, in
 
     ``D_0 = d_0``, ``D_{t+1}(s') = sum_{s,a} D_t(s) pi_t(a | s) P(s' | s, a)``; each row sums to
     ``sum(d_0)``, so the whole sums to ``T`` for a distribution ``d_0``. Discounted visitation
-    is ``sum_t gamma^t D_t``. Unrolled, differentiated by autograd.
+    is ``sum_t gamma^t D_t``. Differentiable in ``policy`` and ``initial`` (see :class:`_FiniteFlow`).
 
     Args:
         policy: ``... x T x S x A`` or ``... x S x A`` (stationary).
@@ -331,13 +331,9 @@ def state_visitation_finite(mdp: TabularMDP, policy: Tensor, *, horizon: int, in
     _check_horizon(horizon)
     policy = _policy_per_step(mdp, policy, horizon)
     d = mdp.initial if initial is None else _check_start(mdp, initial)
-    d = d.expand(*torch.broadcast_shapes(policy.shape[:-3], d.shape[:-1]), mdp.num_states)
-    by_action = policy.transpose(-1, -2)
-    out = [d]
-    for t in range(horizon - 1):
-        d = mdp.pushforward_by_action(d.unsqueeze(-2) * by_action[..., t, :, :])
-        out.append(d)
-    return torch.stack(out, dim=-2)
+    batch = torch.broadcast_shapes(policy.shape[:-3], d.shape[:-1])
+    by_action = policy.transpose(-1, -2).expand(*batch, horizon, mdp.num_actions, mdp.num_states)
+    return _FiniteFlow.apply(by_action, d.expand(*batch, mdp.num_states), mdp)
 
 
 def check_policy(mdp: TabularMDP, policy: Tensor) -> Tensor:
@@ -361,8 +357,9 @@ def check_policy(mdp: TabularMDP, policy: Tensor) -> Tensor:
             bad = (rows - 1).abs() > 1e-6
             index = tuple(int(i) for i in bad.nonzero()[0])
             raise ValueError(f"policy rows must sum to 1; the row at {index} sums to {rows[index].item()}")
-        if float(policy.min()) < 0:
-            raise ValueError(f"policy must be non-negative; got {float(policy.min())}")
+        # amin, not min: min reduces a permuted view (the solvers' action-major policies) 3-5x slower.
+        if float(policy.amin()) < 0:
+            raise ValueError(f"policy must be non-negative; got {float(policy.amin())}")
     return policy
 
 
@@ -556,6 +553,86 @@ class _FlowSolve(torch.autograd.Function):
             lam = _solve_values(mdp, policy, grad, ctx.tolerance, ctx.max_iterations, relative=True)
             grad_policy = mdp.discount * x.unsqueeze(-1) * mdp.expected(lam)
         return grad_policy, lam, None, None, None
+
+
+class _FiniteSoftSweeps(torch.autograd.Function):
+    """Finite-horizon soft value iteration, action-major, with its adjoint recursion.
+
+    Forward, ``t = T-1..0``: ``Q_t = r + gamma E V_{t+1}``, ``V_t = logsumexp_a Q_t``,
+    ``L_t = Q_t - V_t``. Backward, ``t = 0..T-1``: the adjoint of ``V_t`` collects its output
+    gradient, ``-sum_a`` of ``L_t``'s and ``gamma E^T`` of ``Q_{t-1}``'s (``V_t`` enters ``Q_{t-1}``);
+    the adjoint of ``Q_t`` is ``dL_t + pi_t * dV_t``; the reward's gradient sums those over ``t``.
+    """
+
+    @staticmethod
+    def forward(ctx, r, mdp, horizon):  # type: ignore[override]
+        with torch.no_grad():
+            batch, (num_actions, num_states) = r.shape[:-2], r.shape[-2:]
+            log_policy = r.new_empty(*batch, horizon, num_actions, num_states)
+            values = r.new_empty(*batch, horizon, num_states)
+            value = r.new_zeros(*batch, num_states)
+            for t in reversed(range(horizon)):
+                q = log_policy[..., t, :, :]
+                torch.add(r, mdp.expected_by_action(value), alpha=mdp.discount, out=q)
+                value = values[..., t, :]
+                torch.logsumexp(q, -2, out=value)
+                q.sub_(value.unsqueeze(-2))
+        ctx.save_for_backward(log_policy)
+        ctx.mdp, ctx.r_shape = mdp, r.shape
+        return log_policy, values
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_log_policy, grad_values):  # type: ignore[override]
+        (log_policy,) = ctx.saved_tensors
+        mdp = ctx.mdp
+        horizon = log_policy.shape[-3]
+        grad_r = log_policy.new_zeros(log_policy.shape[:-3] + log_policy.shape[-2:])
+        carry = None
+        for t in range(horizon):
+            g_log_policy = grad_log_policy[..., t, :, :]
+            g_value = grad_values[..., t, :] - g_log_policy.sum(-2)
+            if carry is not None:
+                g_value = g_value + carry
+            g_q = torch.addcmul(g_log_policy, log_policy[..., t, :, :].exp(), g_value.unsqueeze(-2))
+            grad_r += g_q
+            if t + 1 < horizon:
+                carry = mdp.discount * mdp.pushforward_by_action(g_q)
+        return grad_r.sum_to_size(ctx.r_shape), None, None
+
+
+class _FiniteFlow(torch.autograd.Function):
+    """``D_0 = d_0``, ``D_{t+1} = E^T (pi_t * D_t)`` for an action-major policy ``... x T x A x S``,
+    with its adjoint: ``lambda_{T-1} = dD_{T-1}``, ``u = E lambda_{t+1}``, ``dpi_t = D_t u``,
+    ``lambda_t = dD_t + sum_a pi_t u``, ``dd_0 = lambda_0``."""
+
+    @staticmethod
+    def forward(ctx, policy, initial, mdp):  # type: ignore[override]
+        with torch.no_grad():
+            horizon = policy.shape[-3]
+            out = initial.new_empty(*initial.shape[:-1], horizon, initial.shape[-1])
+            out[..., 0, :] = initial
+            weights = policy.new_empty(policy.shape[:-3] + policy.shape[-2:])
+            for t in range(horizon - 1):
+                torch.mul(policy[..., t, :, :], out[..., t, :].unsqueeze(-2), out=weights)
+                out[..., t + 1, :] = mdp.pushforward_by_action(weights)
+        ctx.save_for_backward(policy, out)
+        ctx.mdp = mdp
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad):  # type: ignore[override]
+        policy, visits = ctx.saved_tensors
+        mdp = ctx.mdp
+        horizon = policy.shape[-3]
+        grad_policy = torch.zeros_like(policy, memory_format=torch.contiguous_format)
+        lam = grad[..., horizon - 1, :]
+        for t in reversed(range(horizon - 1)):
+            u = mdp.expected_by_action(lam)
+            torch.mul(visits[..., t, :].unsqueeze(-2), u, out=grad_policy[..., t, :, :])
+            lam = grad[..., t, :] + (policy[..., t, :, :] * u).sum(-2)
+        return grad_policy, lam, None
 
 
 # --- checks ---------------------------------------------------------------------------------

@@ -271,6 +271,58 @@ def test_finite_horizon_gradcheck(generator):
     )
 
 
+def _dense_finite(p, reward, horizon, gamma):
+    """The finite recursions with a dense ``S x A x S`` array, unrolled for autograd."""
+    value = torch.zeros(reward.shape[:-1], dtype=reward.dtype)
+    values, log_policies = [], []
+    for _ in range(horizon):
+        q = reward + gamma * torch.einsum("sat,...t->...sa", p, value)
+        value = torch.logsumexp(q, -1)
+        values.insert(0, value)
+        log_policies.insert(0, q - value.unsqueeze(-1))
+    return torch.stack(values, -2), torch.stack(log_policies, -3)
+
+
+def test_finite_horizon_adjoints_match_autograd_through_dense_unrolled_recursions(generator):
+    mdp = random_mdp(9, 3, branch_factor=3, discount=0.9, generator=generator)
+    p = mdp.dense()
+    reward = torch.randn(2, 9, 3, generator=generator, dtype=torch.float64, requires_grad=True)
+    logits = torch.randn(2, 5, 9, 3, generator=generator, dtype=torch.float64, requires_grad=True)
+    initial = torch.rand(9, generator=generator, dtype=torch.float64, requires_grad=True)
+    w_v, w_l, w_q, w_d = (
+        torch.randn(s, generator=generator, dtype=torch.float64) for s in [(2, 5, 9)] + [(2, 5, 9, 3)] * 2 + [(2, 5, 9)]
+    )
+
+    solution = soft_value_iteration_finite(mdp, reward, horizon=5)
+    values, log_policy = _dense_finite(p, reward, 5, mdp.discount)
+    torch.testing.assert_close(solution.values, values)
+    torch.testing.assert_close(solution.log_policy, log_policy)
+    ours = (solution.values * w_v).sum() + (solution.log_policy * w_l).sum() + (solution.q_values * w_q).sum()
+    dense = (values * w_v).sum() + (log_policy * w_l).sum() + ((log_policy + values.unsqueeze(-1)) * w_q).sum()
+    torch.testing.assert_close(torch.autograd.grad(ours, reward)[0], torch.autograd.grad(dense, reward)[0])
+
+    policy = torch.softmax(logits, -1)
+    d = state_visitation_finite(mdp, policy, horizon=5, initial=initial)
+    rows, x = [initial.expand(2, 9)], initial.expand(2, 9)
+    for t in range(4):
+        x = torch.einsum("bs,bsa,sat->bt", x, policy[:, t], p)
+        rows.append(x)
+    plain = torch.stack(rows, -2)
+    torch.testing.assert_close(d, plain)
+    ours = torch.autograd.grad((d * w_d).sum(), (logits, initial), retain_graph=True)
+    dense = torch.autograd.grad((plain * w_d).sum(), (logits, initial))
+    for a, b in zip(ours, dense, strict=True):
+        torch.testing.assert_close(a, b)
+    # A stationary policy is expanded over the horizon; its gradient sums over the steps.
+    stationary = torch.softmax(logits[0, 0], -1)
+    grad = torch.autograd.grad(state_visitation_finite(mdp, stationary, horizon=5).sum(-1).square().sum(), logits)[0]
+    assert torch.isfinite(grad).all()
+    assert torch.autograd.gradcheck(
+        lambda z: state_visitation_finite(mdp, torch.softmax(z, -1), horizon=4),
+        (logits[0, 0].detach().requires_grad_(),),
+    )
+
+
 # --- boundaries ---
 
 
