@@ -276,7 +276,8 @@ def _csr_pair(successors: Tensor, probabilities: Tensor) -> tuple[Tensor, Tensor
 
     Rows are action-major (row ``a S + s`` holds ``P(. | s, a)``): a reduction over actions
     (logsumexp, max, a policy's expectation) then runs over contiguous memory, which is
-    2-3x faster than over the last dimension of an ``S x A`` array.
+    2-3x faster than over the last dimension of an ``S x A`` array. The forward matrix's rows
+    are then padded to one length (see :func:`_uniform_rows`).
     """
     num_states, num_actions, width = successors.shape
     pair = torch.arange(num_states * num_actions, device=successors.device).view(num_states, num_actions)
@@ -291,11 +292,39 @@ def _csr_pair(successors: Tensor, probabilities: Tensor) -> tuple[Tensor, Tensor
         warnings.simplefilter("ignore", UserWarning)
         forward = torch.sparse_coo_tensor(torch.stack([rows, cols]), vals, shape).coalesce()
         backward = torch.sparse_coo_tensor(forward.indices().flip(0), forward.values(), shape[::-1]).coalesce()
-        return _to_csr(forward), _to_csr(backward)
+        return _to_csr(_uniform_rows(forward.to_sparse_csr())), _to_csr(backward.to_sparse_csr())
 
 
-def _to_csr(coo: Tensor) -> Tensor:
-    csr = coo.to_sparse_csr()
+def _uniform_rows(csr: Tensor) -> Tensor:
+    """``csr`` with every row padded by explicit zeros to the longest row's length.
+
+    A CSR product whose row lengths vary at random (a random MDP's pairs reach 1..K states)
+    mispredicts the end of nearly every row: at 4,096 states, 5 actions and 1..5 successors
+    the product takes 2.5x longer than over rows padded to 5. The padding repeats each row's
+    last column, so it reads no new memory, and adds at most the ``S x A x K`` entries the
+    MDP already stores. The transpose (rows of ~K A entries each) gains nothing and is left.
+    """
+    crow, col, val = csr.crow_indices(), csr.col_indices(), csr.values()
+    lengths = crow.diff()
+    width = int(lengths.max()) if lengths.numel() else 0
+    if width == 0 or bool((lengths == width).all()):
+        return csr
+    num_rows = lengths.numel()
+    row = torch.repeat_interleave(torch.arange(num_rows, device=col.device), lengths)
+    slot = torch.arange(col.numel(), device=col.device) - crow[:-1][row]
+    last = col[(crow[1:] - 1).clamp_min(0)]  # an empty row (no entry at all) pads with column 0
+    last = torch.where(lengths > 0, last, torch.zeros_like(last))
+    padded_col = last.unsqueeze(-1).repeat(1, width)
+    padded_val = val.new_zeros(num_rows, width)
+    padded_col[row, slot] = col
+    padded_val[row, slot] = val
+    padded_crow = torch.arange(0, num_rows * width + 1, width, dtype=crow.dtype, device=crow.device)
+    return torch.sparse_csr_tensor(
+        padded_crow, padded_col.reshape(-1), padded_val.reshape(-1), csr.shape, check_invariants=False
+    )
+
+
+def _to_csr(csr: Tensor) -> Tensor:
     if csr.values().numel() < 2**31 - 1 and csr.shape[0] < 2**31 - 1:
         # 32-bit indices move a third fewer bytes per product than 64-bit ones.
         csr = torch.sparse_csr_tensor(

@@ -350,9 +350,12 @@ def check_policy(mdp: TabularMDP, policy: Tensor) -> Tensor:
             f"got {policy.dtype}, {policy.device}"
         )
     with torch.no_grad():
-        # Two passes over the policy: a non-finite entry makes its row's sum non-finite.
+        # Two passes over the policy: a non-finite entry makes its row's sum non-finite (and
+        # aminmax propagates it). No temporaries the size of the rows: fresh memory is paid
+        # for in page faults, which cost as much as the reductions themselves.
         rows = policy.sum(-1)
-        if not float((rows - 1).abs().max()) <= 1e-6:
+        lo, hi = torch.aminmax(rows)
+        if not float(torch.maximum(hi - 1, 1 - lo)) <= 1e-6:
             check_finite("policy", policy)
             bad = (rows - 1).abs() > 1e-6
             index = tuple(int(i) for i in bad.nonzero()[0])
@@ -570,13 +573,20 @@ class _FiniteSoftSweeps(torch.autograd.Function):
             batch, (num_actions, num_states) = r.shape[:-2], r.shape[-2:]
             log_policy = r.new_empty(*batch, horizon, num_actions, num_states)
             values = r.new_empty(*batch, horizon, num_states)
-            value = r.new_zeros(*batch, num_states)
+            steps, step_values = log_policy.unbind(-3), values.unbind(-2)
+            shifted = r.new_empty(*batch, num_actions, num_states)
             for t in reversed(range(horizon)):
-                q = log_policy[..., t, :, :]
-                torch.add(r, mdp.expected_by_action(value), alpha=mdp.discount, out=q)
-                value = values[..., t, :]
-                torch.logsumexp(q, -2, out=value)
-                q.sub_(value.unsqueeze(-2))
+                q = steps[t]
+                if t == horizon - 1:
+                    q.copy_(r)  # V_T = 0
+                else:
+                    torch.add(r, mdp.expected_by_action(step_values[t + 1]), alpha=mdp.discount, out=q)
+                # logsumexp by hand, so that Q_t becomes L_t in place: L = (Q - m) - log sum exp(Q - m).
+                top = q.amax(-2, keepdim=True)
+                q.sub_(top)
+                log_sum = torch.exp(q, out=shifted).sum(-2, keepdim=True).log_()
+                q.sub_(log_sum)
+                torch.add(top, log_sum, out=step_values[t].unsqueeze(-2))
         ctx.save_for_backward(log_policy)
         ctx.mdp, ctx.r_shape = mdp, r.shape
         return log_policy, values
@@ -611,11 +621,12 @@ class _FiniteFlow(torch.autograd.Function):
         with torch.no_grad():
             horizon = policy.shape[-3]
             out = initial.new_empty(*initial.shape[:-1], horizon, initial.shape[-1])
-            out[..., 0, :] = initial
+            steps, policies = out.unbind(-2), policy.unbind(-3)
+            steps[0].copy_(initial)
             weights = policy.new_empty(policy.shape[:-3] + policy.shape[-2:])
             for t in range(horizon - 1):
-                torch.mul(policy[..., t, :, :], out[..., t, :].unsqueeze(-2), out=weights)
-                out[..., t + 1, :] = mdp.pushforward_by_action(weights)
+                torch.mul(policies[t], steps[t].unsqueeze(-2), out=weights)
+                steps[t + 1].copy_(mdp.pushforward_by_action(weights))
         ctx.save_for_backward(policy, out)
         ctx.mdp = mdp
         return out

@@ -106,3 +106,20 @@ def test_negative_probability_names_the_entry():
 def test_bad_input_is_refused_clearly(change, message):
     with pytest.raises(ValueError, match=message):
         TabularMDP(*change(*_pair()))
+
+
+def test_forward_rows_are_padded_to_one_length_without_changing_the_products(generator):
+    # Pairs reach 1..5 states (and one pair repeats a successor): the forward CSR matrix pads
+    # its rows with explicit zeros to one length, which must change no product.
+    mdp = random_mdp(40, 3, branch_factor=5, generator=generator)
+    successors = mdp.successors.clone()
+    successors[0, 0] = successors[0, 0, 0]
+    mdp = TabularMDP(successors, mdp.probabilities, 0.9)
+    lengths = mdp._forward.crow_indices().diff()
+    assert (lengths == lengths[0]).all() and int(lengths[0]) == 5
+    p = mdp.dense()
+    assert int((p > 0).sum(-1).min()) == 1
+    values = torch.randn(40, generator=generator, dtype=torch.float64)
+    torch.testing.assert_close(mdp.expected(values), p @ values)
+    weights = torch.rand(40, 3, generator=generator, dtype=torch.float64)
+    torch.testing.assert_close(mdp.pushforward(weights), torch.einsum("sat,sa->t", p, weights))
