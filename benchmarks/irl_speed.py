@@ -15,17 +15,23 @@ imitation is never a dependency of rewardgp: it lives in its own environment, ma
     python3 -m venv .venv-bench
     .venv-bench/bin/pip install torch==2.13.0 imitation==1.0.1 seals==0.2.1
 
-and is run from there in a subprocess (``--peer-python``); peak memory is each process's peak
+and is run from there in a subprocess (``--peer-python``) with one thread (``OMP_NUM_THREADS``,
+``OPENBLAS_NUM_THREADS`` and ``MKL_NUM_THREADS`` set to 1, as the issue measured it; numpy's
+BLAS would otherwise take both cores, which on this machine makes it slower, not faster). Ours
+is cheap to repeat, so it takes the median of more runs (``--our-repeats``). Peak memory is each process's peak
 resident set (``VmHWM``) minus its resident set after imports (Linux ``/proc/self/status``);
 for imitation it includes building seals' dense array.
 
-Usage: ``python -m benchmarks.irl_speed [--sizes 1024 4096 16384 65536] [--repeats 3]``
+The table is printed and written to ``benchmarks/results/irl_speed.txt`` (raw figures in ``irl_speed.json``).
+
+Usage: ``python -m benchmarks.irl_speed [--sizes 1024 4096 16384 65536] [--repeats 3] [--our-repeats 21]``
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -182,7 +188,8 @@ def bandwidth(repeats: int = 5) -> tuple[float, float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[1024, 4096, 16384, 65536])
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=3, help="imitation's runs per size (about 25 s each at 4,096)")
+    parser.add_argument("--our-repeats", type=int, default=21, help="our runs per size")
     parser.add_argument("--peer-python", default=".venv-bench/bin/python")
     parser.add_argument("--gpirl", action=argparse.BooleanOptionalAction, default=True, help="time one GPIRL fit")
     args = parser.parse_args()
@@ -191,20 +198,29 @@ def main() -> None:
     peer = Path(args.peer_python)
     has_peer = peer.exists()
     read_bw, copy_bw = bandwidth()
-    print(
+    lines: list[str] = []
+
+    def say(line: str) -> None:
+        print(line, flush=True)
+        lines.append(line)
+
+    say(
         f"soft value iteration + visitation, finite horizon {HORIZON}, discount 1, {ACTIONS} actions, "
-        f"branch factor <= {BRANCH}, float64, 1 thread; medians of {args.repeats}"
+        f"branch factor <= {BRANCH}, float64, 1 thread; medians of {args.our_repeats} (ours) and {args.repeats} "
+        "(imitation)"
     )
-    print(f"memory bandwidth (1 thread): read {read_bw:.1f} GB/s, copy {copy_bw:.1f} GB/s (read + write)")
+    say(f"memory bandwidth (1 thread): read {read_bw:.1f} GB/s, copy {copy_bw:.1f} GB/s (read + write)")
+    say("load average (1, 5, 15 min) at the start: " + ", ".join(f"{x:.2f}" for x in os.getloadavg()))
     if not has_peer:
-        print(f"(no {peer}: imitation not measured; see this module's docstring to create it)")
+        say(f"(no {peer}: imitation not measured; see this module's docstring to create it)")
     header = (
         f"{'states':>7} {'ours s':>9} {'imitation s':>12} {'ratio':>8} {'ours MB':>8} {'imit. MB':>9} "
         f"{'tol. pass s':>11} {'sweeps':>6} {'sweep ms':>9} {'GB/s':>6} {'of read bw':>10}"
     )
-    print(header)
-    print("-" * len(header))
+    say(header)
+    say("-" * len(header))
     rows = []
+    one_thread = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     with tempfile.TemporaryDirectory() as tmp:
         for states in args.sizes:
             path = str(Path(tmp) / f"mdp{states}.npz")
@@ -216,10 +232,19 @@ def main() -> None:
                     capture_output=True,
                     text=True,
                     cwd=root,
+                    env=one_thread,
                 )
                 peer_out = json.loads(done.stdout.strip().splitlines()[-1])
             ours_done = subprocess.run(
-                [sys.executable, "-c", OURS, str(states), str(HORIZON), str(args.repeats), path if peer_out else "-"],
+                [
+                    sys.executable,
+                    "-c",
+                    OURS,
+                    str(states),
+                    str(HORIZON),
+                    str(args.our_repeats),
+                    path if peer_out else "-",
+                ],
                 check=True,
                 capture_output=True,
                 text=True,
@@ -237,13 +262,13 @@ def main() -> None:
             imit_text = f"{imit:.3f}" if imit else f"(needs {dense_gb:.0f} GB)"
             ratio_text = f"{imit / ours['seconds']:.0f}x" if imit else "-"
             peer_mb = f"{peer_out['peak_mb']:.0f}" if imit else "-"
-            print(
+            say(
                 f"{states:>7} {ours['seconds']:>9.4f} {imit_text:>12} {ratio_text:>8} {ours['peak_mb']:>8.1f} "
                 f"{peer_mb:>9} {ours['tol_seconds']:>11.3f} {ours['tol_iterations']:>6} "
                 f"{ours['sweep_seconds'] * 1e3:>9.3f} {achieved:>6.2f} {achieved / read_bw:>9.0%}"
             )
             rows.append({"states": states, "ours": ours, "imitation": peer_out})
-    print(
+    say(
         "ours s / imitation s: one finite-horizon pass (partition + occupancy). tol. pass: gamma 0.9, soft VI to "
         "1e-8 (MacQueen bounds) plus visitation to 1e-8. sweep: one soft Bellman backup; GB/s = (CSR bytes + "
         "Q written and read) / sweep time."
@@ -251,14 +276,16 @@ def main() -> None:
     if args.gpirl:
         done = subprocess.run([sys.executable, "-c", GPIRL_FIT], check=True, capture_output=True, text=True, cwd=root)
         fit = json.loads(done.stdout.strip().splitlines()[-1])
-        print(
+        say(
             f"GPIRL fit, objectworld 32 x 32, 16 demonstrations of 8 steps, seed 0: {fit['seconds']:.1f} s "
             f"({fit['inducing']} inducing states: the {fit['demonstrated']} demonstrated ones plus random ones up "
             f"to 64, as the reference; {fit['evaluations']} objective evaluations), EVD {fit['evd']:.3f}"
         )
         rows.append({"gpirl_fit": fit})
+    say("load average (1, 5, 15 min) at the end: " + ", ".join(f"{x:.2f}" for x in os.getloadavg()))
     Path(root / "benchmarks" / "results").mkdir(exist_ok=True)
     (root / "benchmarks" / "results" / "irl_speed.json").write_text(json.dumps(rows, indent=2) + "\n")
+    (root / "benchmarks" / "results" / "irl_speed.txt").write_text("\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":
