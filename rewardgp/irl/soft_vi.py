@@ -574,19 +574,13 @@ class _FiniteSoftSweeps(torch.autograd.Function):
             log_policy = r.new_empty(*batch, horizon, num_actions, num_states)
             values = r.new_empty(*batch, horizon, num_states)
             steps, step_values = log_policy.unbind(-3), values.unbind(-2)
-            shifted = r.new_empty(*batch, num_actions, num_states)
             for t in reversed(range(horizon)):
                 q = steps[t]
                 if t == horizon - 1:
                     q.copy_(r)  # V_T = 0
                 else:
                     torch.add(r, mdp.expected_by_action(step_values[t + 1]), alpha=mdp.discount, out=q)
-                # logsumexp by hand, so that Q_t becomes L_t in place: L = (Q - m) - log sum exp(Q - m).
-                top = q.amax(-2, keepdim=True)
-                q.sub_(top)
-                log_sum = torch.exp(q, out=shifted).sum(-2, keepdim=True).log_()
-                q.sub_(log_sum)
-                torch.add(top, log_sum, out=step_values[t].unsqueeze(-2))
+                q.sub_(torch.logsumexp(q, -2, out=step_values[t]).unsqueeze(-2))
         ctx.save_for_backward(log_policy)
         ctx.mdp, ctx.r_shape = mdp, r.shape
         return log_policy, values
