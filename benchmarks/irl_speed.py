@@ -121,6 +121,9 @@ else:
     reward = torch.randn(states, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
 
 def finite():
+    return state_visitation_finite(mdp, soft_value_iteration_finite(mdp, reward, horizon=horizon), horizon=horizon)
+
+def finite_via_probabilities():
     pi = soft_value_iteration_finite(mdp, reward, horizon=horizon).policy
     return state_visitation_finite(mdp, pi, horizon=horizon)
 
@@ -134,6 +137,7 @@ def to_tolerance():
 with torch.no_grad():
     visits = float(finite().sum())
     seconds, times = median_time(finite, repeats=repeats)
+    via_pi_seconds, _ = median_time(finite_via_probabilities, repeats=repeats)
     tol_seconds, _ = median_time(to_tolerance, repeats=repeats)
     # One soft Bellman sweep, alone.
     v = torch.zeros(states, dtype=torch.float64)
@@ -144,7 +148,7 @@ csr = mdp._forward
 nnz = csr.values().numel()
 csr_bytes = csr.values().element_size() * nnz + csr.col_indices().element_size() * nnz + \
     csr.crow_indices().element_size() * csr.crow_indices().numel()
-print(json.dumps({"seconds": seconds, "times": times, "visits": visits, "tol_seconds": tol_seconds,
+print(json.dumps({"seconds": seconds, "times": times, "via_pi_seconds": via_pi_seconds, "visits": visits, "tol_seconds": tol_seconds,
                   "tol_iterations": info["iterations"], "sweep_seconds": sweep_seconds, "nnz": nnz,
                   "csr_bytes": csr_bytes,
                   "peak_mb": (status("VmHWM") - base) / 1024}))
@@ -214,7 +218,7 @@ def main() -> None:
     if not has_peer:
         say(f"(no {peer}: imitation not measured; see this module's docstring to create it)")
     header = (
-        f"{'states':>7} {'ours s':>9} {'imitation s':>12} {'ratio':>8} {'ours MB':>8} {'imit. MB':>9} "
+        f"{'states':>7} {'ours s':>9} {'via pi s':>9} {'imitation s':>12} {'ratio':>8} {'ours MB':>8} {'imit. MB':>9} "
         f"{'tol. pass s':>11} {'sweeps':>6} {'sweep ms':>9} {'GB/s':>6} {'of read bw':>10}"
     )
     say(header)
@@ -263,13 +267,15 @@ def main() -> None:
             ratio_text = f"{imit / ours['seconds']:.0f}x" if imit else "-"
             peer_mb = f"{peer_out['peak_mb']:.0f}" if imit else "-"
             say(
-                f"{states:>7} {ours['seconds']:>9.4f} {imit_text:>12} {ratio_text:>8} {ours['peak_mb']:>8.1f} "
+                f"{states:>7} {ours['seconds']:>9.4f} {ours['via_pi_seconds']:>9.4f} {imit_text:>12} {ratio_text:>8} "
+                f"{ours['peak_mb']:>8.1f} "
                 f"{peer_mb:>9} {ours['tol_seconds']:>11.3f} {ours['tol_iterations']:>6} "
                 f"{ours['sweep_seconds'] * 1e3:>9.3f} {achieved:>6.2f} {achieved / read_bw:>9.0%}"
             )
             rows.append({"states": states, "ours": ours, "imitation": peer_out})
     say(
-        "ours s / imitation s: one finite-horizon pass (partition + occupancy). tol. pass: gamma 0.9, soft VI to "
+        "ours s / imitation s: one finite-horizon pass (partition + occupancy), the visitation read off the soft VI "
+        "solution; via pi s: the same with the T x S x A probabilities built and passed (both ours). tol. pass: gamma 0.9, soft VI to "
         "1e-8 (MacQueen bounds) plus visitation to 1e-8. sweep: one soft Bellman backup; GB/s = (CSR bytes + "
         "Q written and read) / sweep time."
     )

@@ -323,6 +323,26 @@ def test_finite_horizon_adjoints_match_autograd_through_dense_unrolled_recursion
     )
 
 
+def test_visitation_from_the_solution_matches_visitation_from_its_probabilities(generator):
+    mdp = random_mdp(9, 3, branch_factor=3, discount=1.0, generator=generator)
+    reward = torch.randn(2, 9, generator=generator, dtype=torch.float64, requires_grad=True)
+    initial = torch.rand(9, generator=generator, dtype=torch.float64, requires_grad=True)
+    weights = torch.randn(2, 6, 9, generator=generator, dtype=torch.float64)
+    solution = soft_value_iteration_finite(mdp, reward, horizon=6)
+    fused = state_visitation_finite(mdp, solution, horizon=6, initial=initial)
+    plain = state_visitation_finite(mdp, solution.policy, horizon=6, initial=initial)
+    torch.testing.assert_close(fused, plain)
+    grads = torch.autograd.grad((fused * weights).sum(), (reward, initial), retain_graph=True)
+    for a, b in zip(grads, torch.autograd.grad((plain * weights).sum(), (reward, initial)), strict=True):
+        torch.testing.assert_close(a, b)
+    assert torch.autograd.gradcheck(
+        lambda r: state_visitation_finite(mdp, soft_value_iteration_finite(mdp, r, horizon=4), horizon=4),
+        (reward[0].detach().requires_grad_(),),
+    )
+    with pytest.raises(ValueError, match="log-policy must have shape"):
+        state_visitation_finite(mdp, solution, horizon=5)
+
+
 # --- boundaries ---
 
 
