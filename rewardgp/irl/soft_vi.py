@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from rewardgp._checks import as_tensor, check_finite
+from rewardgp._checks import as_tensor, check_finite, check_like
 from rewardgp.irl.mdp import TabularMDP
 
 DEFAULT_TOLERANCE = 1e-8
@@ -343,11 +343,7 @@ def state_visitation_finite(
                 f"the solution's log-policy must have shape ... x T x S x A = ... x {horizon} x {mdp.num_states} x "
                 f"{mdp.num_actions}; got {tuple(steps.shape)}"
             )
-        if steps.dtype != mdp.dtype or steps.device != mdp.device:
-            raise ValueError(
-                f"the solution must have the MDP's dtype and device ({mdp.dtype}, {mdp.device}); "
-                f"got {steps.dtype}, {steps.device}"
-            )
+        check_like("the solution's log-policy", steps, mdp.probabilities, "the MDP")
         log_space = True
     else:
         steps, log_space = _policy_per_step(mdp, policy, horizon), False
