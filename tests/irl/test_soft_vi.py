@@ -9,6 +9,7 @@ import torch
 from rewardgp.irl.demonstrations import Demonstration
 from rewardgp.irl.mdp import TabularMDP, random_mdp
 from rewardgp.irl.soft_vi import (
+    FiniteSoftSolution,
     policy_evaluation,
     policy_evaluation_finite,
     soft_value_iteration,
@@ -341,6 +342,11 @@ def test_visitation_from_the_solution_matches_visitation_from_its_probabilities(
     )
     with pytest.raises(ValueError, match="log-policy must have shape"):
         state_visitation_finite(mdp, solution, horizon=5)
+    single = FiniteSoftSolution(
+        values=solution.values[0].detach().float(), log_policy=solution.log_policy[0].detach().float()
+    )
+    with pytest.raises(ValueError, match="must have the dtype of the MDP"):
+        state_visitation_finite(mdp, single, horizon=6)
 
 
 # --- boundaries ---
