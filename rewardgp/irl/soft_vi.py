@@ -599,7 +599,7 @@ class _FiniteSoftSweeps(torch.autograd.Function):
                     torch.add(r, mdp.expected_by_action(step_values[t + 1]), alpha=mdp.discount, out=q)
                 q.sub_(torch.logsumexp(q, -2, out=step_values[t]).unsqueeze(-2))
         ctx.save_for_backward(log_policy)
-        ctx.mdp, ctx.r_shape = mdp, r.shape
+        ctx.mdp = mdp
         return log_policy, values
 
     @staticmethod
@@ -619,7 +619,7 @@ class _FiniteSoftSweeps(torch.autograd.Function):
             grad_r += g_q
             if t + 1 < horizon:
                 carry = mdp.discount * mdp.pushforward_by_action(g_q)
-        return grad_r.sum_to_size(ctx.r_shape), None, None
+        return grad_r, None, None
 
 
 class _FiniteFlow(torch.autograd.Function):
