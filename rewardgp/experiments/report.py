@@ -250,7 +250,7 @@ class Report:
             writer = csv.writer(f)
             writer.writerow(header)
             for row in self.rows:
-                cells: list[Any] = ["" if v is None else _text(v) for v in row.setting] + [row.n]
+                cells: list[Any] = [_csv_value(v) for v in row.setting] + [row.n]
                 for metric in self.metrics:
                     s = row.stats[metric]
                     cells += [_csv_number(s.mean), _csv_number(s.se), s.count]
@@ -409,6 +409,7 @@ def plot_curves(records: Sequence[RunRecord], *, by: Sequence[str] | None = None
         ax.bar(range(len(groups)), means, yerr=errors, capsize=3, color=[f"C{i}" for i in range(len(groups))])
         ax.set_xticks(range(len(groups)), labels, rotation=30, ha="right", fontsize=8)
         ax.set_title(metric)
+        ax.set_ylabel("mean ± se over seeds")
     return fig
 
 
@@ -424,7 +425,7 @@ def protocol_of(records: Sequence[RunRecord]) -> Protocol:
     for record in records:
         counts[record.protocol.name] = counts.get(record.protocol.name, 0) + 1
     if len(counts) > 1:
-        mixed = ", ".join(f"{name} ({n})" for name, n in counts.items())
+        mixed = ", ".join(f"{name} ({n})" for name, n in sorted(counts.items()))
         raise ValueError(f"runs of several protocols: {mixed}; report each on its own")
     return records[0].protocol
 
@@ -589,6 +590,15 @@ def _text(value: Any) -> str:
 
 def _number(value: float) -> str:
     return f"{value:.4g}"
+
+
+def _csv_value(value: Any) -> str:
+    """A setting's value in full (the markdown table rounds floats)."""
+    if value is None:
+        return ""
+    if isinstance(value, tuple):
+        return json.dumps(list(value))
+    return str(value)
 
 
 def _csv_number(value: float) -> str:
