@@ -1,52 +1,282 @@
-"""What every trainer shares: a Hydra app over a config dataclass.
+"""What every trainer shares: a Hydra app over one of the library's configuration dataclasses.
 
-A trainer declares its configuration as a dataclass and a ``run(cfg)`` function, and ends
-with ``hydra_main("NAME", Config, run)``. Then
+A trainer ends with ``hydra_main("NAME", Config, run)``, where ``Config`` is the library's
+frozen configuration of a protocol (every field a ``key=value`` override) and ``run`` takes
+an instance of it. Then
 
-    python -m trainers.NAME key=value ...          # one run
-    python -m trainers.NAME -m seed=0,1,2 ...      # a sweep (basic launcher)
-    python -m trainers.NAME -m hydra/launcher=joblib seed=0,1,2 ...   # in local processes
-    python -m trainers.NAME -m hydra/launcher=submitit_slurm ...      # on a Slurm cluster
+    python -m trainers.NAME key=value ...                          # one run
+    python -m trainers.NAME -m seed=0,1,2 ...                      # a sweep (basic launcher)
+    python -m trainers.NAME -m seed=0,1,2 hydra/launcher=joblib    # in local processes
+    python -m trainers.NAME -m seed=0,1,2 hydra/launcher=submitit_local   # submitit (Slurm: submitit_slurm)
+    python -m trainers.NAME --help                                 # every key, its meaning and allowed values
+
+Before Hydra starts (and so before any heavy work) the overrides are checked against the
+configuration: an unknown key (also with ``+``), a value of the wrong type or one the
+configuration refuses is one line on stderr naming the key, the value and what is allowed,
+with exit status 2. A run that stops early (a rater out of input, Ctrl-C) exits with status 3
+(130 for Ctrl-C) and prints the command that resumes it.
 
 Hydra's working directory is not changed and its own files go to ``RUN_DIR/.hydra``, so
-everything of one run lives in its ``run_dir``.
+everything of one run lives in its ``run_dir``. ``REWARDGP_SMOKE=1`` applies the trainer's
+smoke overrides (small iteration counts; the README's commands run so in the test suite).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import inspect
+import itertools
+import os
+import re
+import shlex
 import sys
-from collections.abc import Callable
+import typing
+from collections.abc import Callable, Mapping
 from typing import Any
 
-import hydra
-from hydra.core.config_store import ConfigStore
-from omegaconf import DictConfig, OmegaConf
+#: Hydra settings every trainer uses, unless given on the command line.
+HYDRA_DEFAULTS = (
+    "hydra.run.dir=${run_dir}",
+    "hydra.sweep.dir=${run_dir}",
+    "hydra.sweep.subdir=.",
+    "hydra.job.chdir=False",
+    "hydra/job_logging=disabled",
+    "hydra/hydra_logging=disabled",
+)
+#: Exit statuses: a configuration error, a run stopped early, Ctrl-C.
+EXIT_CONFIG, EXIT_STOPPED, EXIT_INTERRUPTED = 2, 3, 130
+#: Most combinations of swept values checked before a sweep starts.
+MAX_CHECKED_COMBINATIONS = 512
 
 
-def to_dataclass(cfg: DictConfig, cls: type) -> Any:
-    """The Hydra config as an instance of its dataclass (type-checked values)."""
-    obj = OmegaConf.to_object(cfg)
-    if not isinstance(obj, cls):
-        obj = cls(**obj)  # type: ignore[arg-type]
-    return obj
+def _register_resolvers() -> None:
+    """Interpolations the trainers' defaults use: ``${rewardgp_label:MODE,ACQUISITION}`` is the
+    acquisition's name in mode ``active``, else the mode (as :attr:`ActiveExperiment.label`)."""
+    from omegaconf import OmegaConf
+
+    if not OmegaConf.has_resolver("rewardgp_label"):
+        OmegaConf.register_new_resolver(
+            "rewardgp_label", lambda mode, acquisition: acquisition if mode == "active" else mode
+        )
 
 
-def hydra_main(name: str, config_cls: type, run: Callable[[Any], Any]) -> None:
-    """Register ``config_cls`` as the config ``name`` and run ``run`` on it under Hydra."""
-    ConfigStore.instance().store(name=name, node=config_cls)
-    defaults = [
-        "hydra.run.dir=${run_dir}",
-        "hydra.sweep.dir=${run_dir}",
-        "hydra.sweep.subdir=.",
-        "hydra.job.chdir=False",
-        "hydra/job_logging=disabled",
-        "hydra/hydra_logging=disabled",
+class ConfigError(ValueError):
+    """A command-line override the configuration refuses."""
+
+
+def attribute_docs(cls: type) -> dict[str, str]:
+    """``{field: meaning}`` from the ``Attributes:`` sections of ``cls``'s and its bases' docstrings."""
+    docs: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        text = inspect.cleandoc(klass.__doc__ or "")
+        match = re.search(r"^Attributes:\n(.*?)(?:^\S|\Z)", text + "\n", flags=re.M | re.S)
+        if match is None:
+            continue
+        name = None
+        for line in match.group(1).splitlines():
+            entry = re.match(r"^    (\w+)(?: \(.*?\))?: (.*)$", line)
+            if entry:
+                name = entry.group(1)
+                docs[name] = entry.group(2).strip()
+            elif name and line.startswith("        "):
+                docs[name] += " " + line.strip()
+    return docs
+
+
+def _type_name(tp: Any) -> str:
+    if isinstance(tp, str):
+        return tp
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+        return " or ".join(_type_name(a) for a in typing.get_args(tp))
+    if origin is not None:
+        args = ", ".join(_type_name(a) for a in typing.get_args(tp))
+        return f"{origin.__name__}[{args}]"
+    return "null" if tp is type(None) else getattr(tp, "__name__", str(tp))
+
+
+def _field_types(cls: type) -> dict[str, Any]:
+    hints = typing.get_type_hints(cls)
+    return {f.name: hints.get(f.name, f.type) for f in dataclasses.fields(cls)}
+
+
+def usage(name: str, cls: type, *, choices: Mapping[str, Any] | None = None) -> str:
+    """The ``--help`` text: every key with its type, default, meaning and allowed values."""
+    docs = attribute_docs(cls)
+    types = _field_types(cls)
+    lines = [
+        f"usage: python -m trainers.{name} [-m] [key=value ...] [hydra/launcher=joblib|submitit_local|submitit_slurm]",
+        "",
+        "Every key is a key=value override; -m sweeps comma-separated values (seed=0,1,2).",
+        "",
+        "keys:",
     ]
-    given = {arg.split("=", 1)[0] for arg in sys.argv[1:] if "=" in arg}
-    sys.argv[1:1] = [d for d in defaults if d.split("=", 1)[0] not in given]
+    for f in dataclasses.fields(cls):
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+        lines.append(f"  {f.name} ({_type_name(types[f.name])}, default {default!r})")
+        if f.name in docs:
+            lines.append(f"      {docs[f.name]}")
+        allowed = (choices or {}).get(f.name)
+        if allowed:
+            lines.append(f"      allowed: {', '.join(allowed)}")
+    return "\n".join(lines)
+
+
+def _parse(argv: list[str]) -> tuple[list[str], list[Any]]:
+    """``(flags, overrides)`` of a command line (Hydra's own parser for the overrides)."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import OverrideParseException
+
+    flags = [a for a in argv if (a.startswith("-") and not a.startswith("--")) or a in ("--multirun",)]
+    rest = [a for a in argv if a not in flags]
+    try:
+        return flags, OverridesParser.create().parse_overrides(rest)
+    except OverrideParseException as err:
+        raise ConfigError(str(err).splitlines()[0]) from None
+
+
+def check_overrides(
+    cls: type, argv: list[str], *, defaults: Mapping[str, Any] | None = None, allowed_flags: tuple[str, ...] = ()
+) -> None:
+    """Refuse, with one line naming the key, the value and what is allowed, an override the
+    configuration ``cls`` does not take: an unknown key, ``+key`` for a key that is not inside
+    a dictionary field, a value of the wrong type, or one that ``cls`` refuses (each swept
+    value is checked, in combination with the others, up to :data:`MAX_CHECKED_COMBINATIONS`).
+    """
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    _register_resolvers()
+    flags, overrides = _parse(argv)
+    for flag in flags:
+        if flag not in ("-m", "--multirun", *allowed_flags):
+            raise ConfigError(f"unknown option {flag!r}; options: -m (sweep), --help")
+    types = _field_types(cls)
+    names = list(types)
+    values: list[list[tuple[str, str]]] = []
+    for override in overrides:
+        key = override.key_or_group
+        if key == "hydra" or key.startswith(("hydra.", "hydra/")):
+            continue
+        top = key.split(".", 1)[0]
+        if top not in types:
+            raise ConfigError(f"unknown key {key!r}; the keys are: {', '.join(names)} (see --help)")
+        inside_dict = "." in key and typing.get_origin(types[top]) in (dict, Mapping)
+        if (override.is_add() or override.is_force_add()) and not inside_dict:
+            raise ConfigError(f"+{key}: {key} is a key of the configuration already; write {key}=VALUE without '+'")
+        if override.is_delete():
+            raise ConfigError(f"~{key}: keys cannot be deleted; set {key}=VALUE instead")
+        if "." in key and not inside_dict:
+            raise ConfigError(f"unknown key {key!r}: {top} is a {_type_name(types[top])}, not a dictionary")
+        given = list(override.sweep_string_iterator()) if override.is_sweep_override() else None
+        if given is None:
+            given = [override.get_value_element_as_str()]
+        values.append([(key, v) for v in given])
+    combos = itertools.product(*values) if values else iter([()])
+    for count, combo in enumerate(combos):
+        if count >= MAX_CHECKED_COMBINATIONS:
+            break
+        node = OmegaConf.structured(cls)
+        OmegaConf.set_readonly(node, False)
+        for key, value in (defaults or {}).items():
+            node[key] = value
+        for key, value in combo:
+            try:
+                OmegaConf.update(node, key, OmegaConf.create({"v": _yaml(value)})["v"], force_add=True)
+            except OmegaConfBaseException as err:
+                expected = _type_name(types[key.split(".", 1)[0]])
+                raise ConfigError(f"{key}={value}: expected {expected} ({_first_line(err)})") from None
+        try:
+            OmegaConf.to_object(node)
+        except OmegaConfBaseException as err:
+            raise ConfigError(_first_line(err)) from None
+        except (ValueError, TypeError) as err:
+            given = ", ".join(f"{k}={v}" for k, v in combo)
+            raise ConfigError(f"{err}" + (f" (with {given})" if given and len(combo) > 1 else "")) from None
+
+
+def _yaml(value: str) -> Any:
+    import yaml
+
+    try:
+        return yaml.safe_load(value) if value != "" else ""
+    except yaml.YAMLError:
+        return value
+
+
+def _first_line(err: BaseException) -> str:
+    return str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+
+
+def _resume_command(name: str, argv: list[str], run_dir: str) -> str:
+    keep = [a for a in argv if not a.startswith(("resume=", "run_dir=", "-m", "--multirun"))]
+    return shlex.join(["python", "-m", f"trainers.{name}", *keep, f"run_dir={run_dir}", "resume=true"])
+
+
+def fail(message: str, status: int = EXIT_CONFIG) -> typing.NoReturn:
+    """Print ``error: message`` on stderr and exit with ``status``."""
+    print(f"error: {message}", file=sys.stderr)
+    sys.exit(status)
+
+
+def hydra_main(
+    name: str,
+    config_cls: type,
+    run: Callable[[Any], Any],
+    *,
+    defaults: Mapping[str, Any] | None = None,
+    smoke: Mapping[str, Any] | None = None,
+    choices: Mapping[str, Any] | None = None,
+) -> None:
+    """Run ``run`` on the configuration the command line gives, under Hydra.
+
+    Args:
+        name: The trainer's module name under ``trainers``.
+        config_cls: The library's (frozen) configuration dataclass.
+        run: Called with the configuration instance.
+        defaults: Trainer defaults replacing the dataclass's (e.g. a ``run_dir`` template
+            with Hydra interpolations).
+        smoke: Overrides applied when ``REWARDGP_SMOKE=1`` (small iteration counts).
+        choices: Allowed values per key, for ``--help``.
+    """
+    import hydra
+    from hydra.core.config_store import ConfigStore
+    from omegaconf import DictConfig, OmegaConf
+
+    from rewardgp.experiments.rundir import RunDirectoryError, RunStopped
+    from rewardgp.raters.store import StoreMismatchError
+
+    argv = sys.argv[1:]
+    if "--help" in argv or "-h" in argv:
+        print(usage(name, config_cls, choices={k: tuple(v) for k, v in (choices or {}).items()}))
+        sys.exit(0)
+    if os.environ.get("REWARDGP_SMOKE") == "1" and smoke:
+        argv = [a for a in argv if a.split("=", 1)[0] not in smoke] + [f"{k}={v}" for k, v in smoke.items()]
+    try:
+        check_overrides(config_cls, argv, defaults=defaults)
+    except ConfigError as err:
+        fail(str(err))
+    node = OmegaConf.structured(config_cls)
+    OmegaConf.set_readonly(node, False)
+    for key, value in (defaults or {}).items():
+        node[key] = value
+    ConfigStore.instance().store(name=name, node=node)
+    given = {a.split("=", 1)[0] for a in argv if "=" in a}
+    sys.argv[1:] = argv + [d for d in HYDRA_DEFAULTS if d.split("=", 1)[0] not in given]
 
     @hydra.main(version_base=None, config_name=name)
     def _main(cfg: DictConfig) -> Any:
-        return run(to_dataclass(cfg, config_cls))
+        try:
+            config = OmegaConf.to_object(cfg)
+        except (ValueError, TypeError) as err:
+            fail(str(err))
+        try:
+            return run(config)
+        except RunStopped as stop:
+            print(f"\nStopped: {stop}", file=sys.stderr)
+            print(f"Resume with: {_resume_command(name, argv, str(stop.run_dir))}", file=sys.stderr)
+            sys.exit(EXIT_INTERRUPTED if stop.interrupted else EXIT_STOPPED)
+        except (RunDirectoryError, StoreMismatchError) as err:  # refused before the run changed anything
+            fail(str(err))
 
     _main()

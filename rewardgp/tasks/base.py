@@ -94,6 +94,22 @@ class Rollouts:
             paths=torch.cat([b.paths for b in batches]) if all(with_paths) else None,
         )
 
+    def state_dict(self) -> dict[str, Tensor | None]:
+        """The four fields as plain tensors (for checkpoints, which hold tensors only)."""
+        return {
+            "contexts": self.contexts,
+            "parameters": self.parameters,
+            "outcomes": self.outcomes,
+            "paths": self.paths,
+        }
+
+    @classmethod
+    def from_state_dict(cls, state: dict[str, Tensor | None]) -> Rollouts:
+        """Rebuild what :meth:`state_dict` gave (the fields are checked as on construction)."""
+        return cls(
+            contexts=state["contexts"], parameters=state["parameters"], outcomes=state["outcomes"], paths=state["paths"]
+        )
+
     def detach(self) -> Rollouts:
         """The same rollouts, cut from any autograd graph."""
         return Rollouts(

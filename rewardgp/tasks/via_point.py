@@ -305,6 +305,13 @@ class ViaPointTask(EpisodicTask):
             ax.set_title(title)
         return fig
 
+    def marker_legend(self) -> list[tuple[str, str]]:
+        """What the coloured markers of :meth:`render` mean: ``(hex colour, meaning)`` pairs."""
+        from rewardgp.tasks.arm import MARKER_COLOURS
+
+        hex_colour = ["#" + "".join(f"{round(255 * c):02x}" for c in rgba[:3]) for rgba in MARKER_COLOURS[:2]]
+        return [(hex_colour[0], "via point (pass it mid-way)"), (hex_colour[1], "goal (end there)")]
+
     def render(self, rollouts: Rollouts, index: int = 0, **kwargs: Any) -> Any:
         """MuJoCo frames of one rollout with its via point (red) and the goal (green).
 

@@ -1,15 +1,15 @@
-"""The continuous IOC trainer writes its run directory (tiny settings)."""
+"""The continuous-IOC protocol writes its run directory (tiny settings)."""
 
 import json
 
 import pytest
 
-from trainers.ioc import IOCConfig, run
+from rewardgp.experiments.ioc import IOCExperiment, run
 
 
 def test_trainer_writes_summary_figure_and_events(tmp_path):
-    cfg = IOCConfig(demos=3, test_starts=3, restarts=2, max_iter=30, run_dir=str(tmp_path / "run"))
-    summary = run(cfg)
+    cfg = IOCExperiment(demos=3, test_starts=3, restarts=2, max_iter=30, run_dir=str(tmp_path / "run"))
+    summary = run(cfg).summary
     saved = json.loads((tmp_path / "run" / "summary.json").read_text())
     for key in (
         "task",
@@ -32,6 +32,6 @@ def test_trainer_writes_summary_figure_and_events(tmp_path):
 
 def test_config_rejects_unknown_choices():
     with pytest.raises(ValueError, match="task"):
-        IOCConfig(task="moon")
+        IOCExperiment(task="moon")
     with pytest.raises(ValueError, match="optimal"):
-        IOCConfig(optimal="sometimes")
+        IOCExperiment(optimal="sometimes")

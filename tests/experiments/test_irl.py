@@ -1,4 +1,4 @@
-"""The IRL trainer writes a run directory from which the EVDs can be checked independently."""
+"""The tabular IRL protocol writes a run directory from which the EVDs can be checked independently."""
 
 import json
 import subprocess
@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from rewardgp.experiments.irl import IRLExperiment, run
 from rewardgp.irl.metrics import expected_value_difference
 from rewardgp.tasks.highway import highway_from_description
 from rewardgp.tasks.objectworld import objectworld_from_description
-from trainers.irl import IRLTrainerConfig, run
 
 ROOT = Path(__file__).parents[2]
 
@@ -30,15 +30,24 @@ def _check_run_dir(run_dir: Path, transfers: int) -> dict:
         evds.append(float(expected_value_difference(world.mdp, world.reward, torch.from_numpy(learned))))
     assert abs(evds[0] - summary["evd_train"]) < 1e-6
     assert abs(np.mean(evds[1:]) - summary["evd_transfer"]) < 1e-6
-    assert any((run_dir / "tb").rglob("events.out.tfevents*"))
+    events = list((run_dir / "tb").rglob("events.out.tfevents*"))
+    assert events
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    tags = set()
+    for event_file in events:
+        accumulator = EventAccumulator(str(event_file))
+        accumulator.Reload()
+        tags |= set(accumulator.Tags()["images"])
+    assert {"reward/train/learned", "reward/train/true"} <= tags
     return summary
 
 
 def test_run_writes_a_checkable_run_dir(tmp_path):
-    cfg = IRLTrainerConfig(method="maxent", size=6, demos=4, transfers=2, run_dir=str(tmp_path / "run"))
-    summary = run(cfg)
+    cfg = IRLExperiment(method="maxent", size=6, demos=4, transfers=2, run_dir=str(tmp_path / "run"))
+    summary = run(cfg).summary
     assert _check_run_dir(tmp_path / "run", 2) == summary
-    assert run(cfg)["evd_train"] == summary["evd_train"]  # same seed, same result
+    assert run(cfg).summary["evd_train"] == summary["evd_train"]  # same seed, same result
 
 
 def test_hydra_command_line_runs_gpirl_on_highway(tmp_path):

@@ -1,15 +1,23 @@
-"""The IRL experiment protocol of Levine et al. 2011, Sec. 6, as one callable.
+"""The tabular IRL protocol of Levine et al. 2011, Sec. 6: worlds, demonstrations, the fit, EVD.
 
 A random world from the seed, demonstrations sampled from the soft-optimal policy of its true
 reward, the learner (MaxEnt IRL or GPIRL), and the expected value difference of the learned
-reward in the training world and in new random worlds read off their features. The trainer
-(``python -m trainers.irl``), ``benchmarks/irl_evd.py`` and notebooks call :func:`run_irl`.
+reward in the training world and in new random worlds read off their features.
+:func:`run_protocol` does the work and writes nothing (``benchmarks/irl_evd.py`` and the
+notebooks call it); :func:`run` also writes the run directory: TensorBoard events (the
+objective per evaluation of the final optimisation, GPIRL's objective per restart, the EVDs,
+the learned and true rewards as images), ``summary.json``, ``world.json`` (every world's full
+description: rebuild one with ``objectworld_from_description`` / ``highway_from_description``),
+``reward.npy`` (``(1 + transfers) x S``: the learned reward per state in the training world,
+then in each transfer world) and ``true_reward.npy`` (the same layout, the true rewards).
+``python -m trainers.irl`` takes every field of :class:`IRLExperiment` as a ``key=value`` override.
 """
 
 from __future__ import annotations
 
 import time
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -20,15 +28,15 @@ from rewardgp.irl.gpirl import GPIRLConfig, gpirl
 from rewardgp.irl.maxent import maxent_irl
 from rewardgp.irl.metrics import expected_value_difference
 from rewardgp.irl.soft_vi import soft_value_iteration
-from rewardgp.logging import RunLogger
+from rewardgp.logging import RunLogger, write_json
 
 METHODS = ("maxent", "gpirl")
 ENVS = ("objectworld", "highway")
 
 
 @dataclass(frozen=True)
-class IRLProtocol:
-    """One experiment of the NIPS 2011 protocol (what ``trainers.irl`` runs).
+class IRLExperiment:
+    """One run of the NIPS 2011 protocol (what ``trainers.irl`` runs).
 
     Attributes:
         method: ``maxent`` or ``gpirl``.
@@ -42,6 +50,9 @@ class IRLProtocol:
         discount: The MDP's discount.
         inducing: GPIRL: demonstrated states plus random ones up to this many.
         restarts: GPIRL: random starts of the inducing rewards.
+        threads: torch's thread count.
+        progress: Progress bars (a line every 30 s when stderr is a log file).
+        run_dir: Where :func:`run` writes.
     """
 
     method: str = "gpirl"
@@ -55,6 +66,21 @@ class IRLProtocol:
     discount: float = 0.9
     inducing: int = 64
     restarts: int = 5
+    threads: int = 1
+    progress: bool = True
+    run_dir: str = "runs/irl/run"
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}; got {self.method!r}")
+        if self.env not in ENVS:
+            raise ValueError(f"env must be one of {ENVS}; got {self.env!r}")
+        if self.demos < 1 or self.transfers < 0:
+            raise ValueError(f"demos must be >= 1 and transfers >= 0; got {self.demos}, {self.transfers}")
+        if self.size < 2:
+            raise ValueError(f"size must be >= 2; got {self.size}")
+        if self.demo_length is not None and self.demo_length < 1:
+            raise ValueError(f"demo_length must be >= 1 or None; got {self.demo_length}")
 
 
 @dataclass(frozen=True)
@@ -92,12 +118,8 @@ def build_world(env: str, size: int, *, generator: torch.Generator, determinism:
     raise ValueError(f"env must be one of {ENVS}; got {env!r}")
 
 
-def run_irl(cfg: IRLProtocol, *, logger: RunLogger | None = None) -> IRLRun:
-    """One run of the protocol; writes no files (``trainers.irl`` writes the run directory)."""
-    if cfg.method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}; got {cfg.method!r}")
-    if cfg.demos < 1 or cfg.transfers < 0:
-        raise ValueError(f"demos must be >= 1 and transfers >= 0; got {cfg.demos}, {cfg.transfers}")
+def run_protocol(cfg: IRLExperiment, *, logger: RunLogger | None = None) -> IRLRun:
+    """One run of the protocol; writes no files (:func:`run` writes the run directory)."""
     generator = torch.Generator().manual_seed(cfg.seed)
     world = build_world(cfg.env, cfg.size, generator=generator, determinism=cfg.determinism, discount=cfg.discount)
     length = cfg.demo_length or (8 if cfg.env == "objectworld" else 32)
@@ -151,3 +173,45 @@ def run_irl(cfg: IRLProtocol, *, logger: RunLogger | None = None) -> IRLRun:
         "config": asdict(cfg),
     }
     return IRLRun(summary=summary, worlds=worlds, learned=learned, demonstrations=demos, result=result)
+
+
+def reward_image(world: Any, reward: torch.Tensor) -> Any:
+    """A matplotlib figure of a per-state reward laid out as the world (objectworld's grid,
+    highway's lanes by road cells, speeds side by side)."""
+    import matplotlib.figure
+
+    values = reward.detach().cpu().double()
+    if hasattr(world, "grid"):  # objectworld: [y, x]
+        grid = world.grid(values)
+    else:  # highway: rows lane-major by speed, columns the road's cells
+        grid = values.reshape(world.length, -1).T
+    fig = matplotlib.figure.Figure(figsize=(4, 4 * grid.shape[0] / max(grid.shape[1], 1) + 0.6))
+    ax = fig.add_subplot()
+    image = ax.imshow(grid.numpy(), origin="lower", cmap="viridis", aspect="auto")
+    fig.colorbar(image, ax=ax)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    return fig
+
+
+def run(cfg: IRLExperiment) -> IRLRun:
+    """Run the protocol and write ``cfg.run_dir`` (see the module docstring)."""
+    torch.set_num_threads(cfg.threads)
+    run_dir = Path(cfg.run_dir)
+    with RunLogger(run_dir) as logger:
+        out = run_protocol(cfg, logger=logger)
+        for name, world, learned in zip(out.summary["reward_rows"], out.worlds, out.learned, strict=True):
+            logger.figure(f"reward/{name}/learned", reward_image(world, learned), 0)
+            logger.figure(f"reward/{name}/true", reward_image(world, world.reward), 0)
+        logger.hparams(
+            {k: v for k, v in asdict(cfg).items() if k not in ("run_dir", "progress", "threads")},
+            {"evd_train": out.summary["evd_train"], "evd_transfer": out.summary["evd_transfer"] or float("nan")},
+        )
+    write_json(
+        run_dir / "world.json",
+        {"train": out.worlds[0].describe(), "transfer": [w.describe() for w in out.worlds[1:]]},
+    )
+    np.save(run_dir / "reward.npy", out.learned.detach().cpu().numpy())
+    np.save(run_dir / "true_reward.npy", torch.stack([w.reward for w in out.worlds]).cpu().numpy())
+    write_json(run_dir / "summary.json", out.summary)
+    return out
