@@ -4,7 +4,7 @@ Per iteration: sample contexts and parameters from the policy, execute them, add
 outcomes to the library; then the reward update (nominate o+ by the acquisition function
 and ask the rater while the lambda rule says so, refitting the GP after each rating); then
 the REPS policy update on the GP's posterior mean. The robot never sees the true reward:
-only the oracle variant (``acquisition="oracle"``) updates on it, as a ceiling.
+only the oracle mode (``mode="oracle"``) updates on it, as a ceiling.
 
 Which outcomes are candidates. The paper's "library of observed outcomes" leaves open
 whether o+ is sought among all outcomes so far or only among the rollouts the next policy
@@ -25,6 +25,8 @@ import torch
 from botorch.acquisition import AcquisitionFunction
 from torch import Tensor
 
+from rewardgp._registry import Registry
+from rewardgp._seeds import eval_contexts_stream, eval_noise_stream
 from rewardgp.acquisition import (
     AcquisitionFactory,
     ExpectedPolicyDivergence,
@@ -39,8 +41,13 @@ from rewardgp.policy import EpisodicREPS, LinearGaussianPolicy, mixture_log_impo
 from rewardgp.raters.store import RatingStore
 from rewardgp.tasks.base import EpisodicTask, Rollouts
 
-ACQUISITION_CHOICES = ("pi", "ei", "ucb", "hedge", "epd", "random", "all", "oracle", "custom")
+#: The loop's modes: ``active`` asks about the acquisition function's nominee under the lambda rule,
+#: ``random`` about a random candidate under the same rule, ``all`` rates every rollout and
+#: ``oracle`` updates on the true reward. Modes are not acquisition functions.
+MODES = ("active", "random", "all", "oracle")
 CANDIDATE_CHOICES = ("all", "current")
+#: The stateful acquisition functions the loop builds itself (they need the loop's context).
+LOOP_ACQUISITIONS = ("hedge", "epd")
 
 
 @dataclass(frozen=True)
@@ -48,9 +55,13 @@ class ActiveConfig:
     """How the loop learns. Defaults are the configuration the benchmark shows best.
 
     Attributes:
-        acquisition: ``pi``, ``ei``, ``ucb``, ``hedge``, ``epd``, ``random`` (a random
-            nominee, same lambda rule), ``all`` (rate every rollout), ``oracle`` (REPS on
-            the true reward, no ratings) or ``custom`` (the learner's ``acquisition_factory``).
+        mode: ``active`` (ask about the acquisition function's nominee while the lambda rule
+            says so), ``random`` (a random nominee, same lambda rule), ``all`` (rate every
+            rollout) or ``oracle`` (REPS on the true reward, no ratings).
+        acquisition: With ``mode="active"``: an acquisition function's name (``pi``,
+            ``log_pi``, ``ei``, ``log_ei``, ``ucb``, ``hedge``, ``epd``), an import path
+            ``module:attribute`` of your own factory ``(model, best_f) -> AcquisitionFunction``,
+            or the label of the ``acquisition_factory`` given to the learner.
         threshold: lambda: ask only if sigma(o+)/sigma_n > lambda.
         candidates: ``"current"`` (this iteration's rollouts) or ``"all"`` (the library).
         top_k: The lambda test looks at the k best nominees, not just the argmax.
@@ -71,6 +82,7 @@ class ActiveConfig:
         eval_rollouts: Fresh rollouts per evaluation of the true return.
     """
 
+    mode: str = "active"
     acquisition: str = "ucb"
     threshold: float = 1.5
     candidates: str = "current"
@@ -90,8 +102,13 @@ class ActiveConfig:
     eval_rollouts: int = 100
 
     def __post_init__(self) -> None:
-        if self.acquisition not in ACQUISITION_CHOICES:
-            raise ValueError(f"acquisition must be one of {ACQUISITION_CHOICES}; got {self.acquisition!r}")
+        if self.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}; got {self.mode!r}")
+        if self.acquisition in MODES:
+            raise ValueError(
+                f"acquisition={self.acquisition!r} is a mode of the loop, not an acquisition function: "
+                f"pass mode={self.acquisition!r}"
+            )
         if self.candidates not in CANDIDATE_CHOICES:
             raise ValueError(f"candidates must be one of {CANDIDATE_CHOICES}; got {self.candidates!r}")
         if self.threshold < 0:
@@ -101,7 +118,7 @@ class ActiveConfig:
                 raise ValueError(f"{name} must be >= 1; got {getattr(self, name)}")
         if self.rollouts_per_iteration < 2:
             raise ValueError(f"rollouts_per_iteration must be >= 2; got {self.rollouts_per_iteration}")
-        if self.initial_ratings < 2 and self.acquisition != "oracle":
+        if self.initial_ratings < 2 and self.mode != "oracle":
             raise ValueError(f"initial_ratings must be >= 2 (a GP needs two ratings); got {self.initial_ratings}")
         if self.max_queries_per_iteration < 0:
             raise ValueError(f"max_queries_per_iteration must be >= 0; got {self.max_queries_per_iteration}")
@@ -165,13 +182,16 @@ class ActiveRewardLearner:
             ``None``. Its training ratings stay in every refit, before this run's own; no
             initial ratings are asked, and with ``max_queries_per_iteration=0`` the policy
             learns from it alone. A resumed learner must be given the same model.
-        acquisition_factory: With ``config.acquisition="custom"``: your own acquisition,
-            ``(model, best_f) -> AcquisitionFunction`` (any BoTorch acquisition function over
-            ``b x 1 x d`` outcomes), e.g. ``lambda m, f: qUpperConfidenceBound(m, beta=4.0)``.
-        model_factory: ``(outcomes, ratings) -> RewardGP`` for the first reward model, e.g.
-            with your own GPyTorch kernel (``RewardGP(o, r, covar_module=...)``) or a
-            :class:`~rewardgp.models.DeepKernelRewardGP`; refits keep its configuration
-            (:meth:`RewardGP.refit`). ``None``: the paper's squared exponential.
+        acquisition_factory: Your own acquisition, ``(model, best_f) -> AcquisitionFunction``
+            (any BoTorch acquisition function over ``b x 1 x d`` outcomes), e.g.
+            ``lambda m, f: qUpperConfidenceBound(m, beta=4.0)``; ``config.acquisition`` is then
+            only its label. ``None``: ``config.acquisition`` names it.
+        model_factory: ``(outcomes, ratings) -> RewardGP``, an unfitted reward model, e.g. with
+            your own GPyTorch kernel (``RewardGP(o, r, covar_module=...)``), a
+            :class:`~rewardgp.models.DeepKernelRewardGP` or a registered model by name
+            (:func:`rewardgp.models.build_model`); refits keep its configuration
+            (:meth:`RewardGP.refit`) and a resumed learner rebuilds its model through it.
+            ``None``: the paper's squared exponential.
     """
 
     def __init__(
@@ -188,11 +208,8 @@ class ActiveRewardLearner:
     ) -> None:
         if reward_model is not None:
             _check_reward_model(reward_model, task)
-        if (config.acquisition == "custom") != (acquisition_factory is not None):
-            raise ValueError(
-                "acquisition='custom' and an acquisition_factory go together; got "
-                f"acquisition={config.acquisition!r} and acquisition_factory={acquisition_factory!r}"
-            )
+        if acquisition_factory is None and config.mode == "active" and config.acquisition not in LOOP_ACQUISITIONS:
+            acquisition_factory = resolve_acquisition(config.acquisition, beta=config.ucb_beta)
         self.acquisition_factory = acquisition_factory
         self.model_factory = model_factory
         self.task = task
@@ -213,14 +230,13 @@ class ActiveRewardLearner:
         self.rollouts: Rollouts | None = None
         self.model: RewardGP | None = reward_model
         self.reward_model = reward_model
-        self.hedge = GPHedge(eta=config.hedge_eta, generator=self.generator) if config.acquisition == "hedge" else None
+        hedge = config.mode == "active" and config.acquisition == "hedge"
+        self.hedge = GPHedge(eta=config.hedge_eta, generator=self.generator) if hedge else None
         self.ratings: list[Rating] = []
         self.skipped: set[int] = set()
         self.batches: list[tuple[LinearGaussianPolicy, Tensor]] = []  # (policy that drew, library indices)
         self.iteration = 0
-        self._eval_contexts = task.sample_contexts(
-            config.eval_rollouts, generator=torch.Generator().manual_seed(10_007 + seed)
-        )
+        self._eval_contexts = task.sample_contexts(config.eval_rollouts, generator=eval_contexts_stream(seed))
 
     # ------------------------------------------------------------------ queries
     @property
@@ -280,10 +296,7 @@ class ActiveRewardLearner:
         if outcomes.shape[0] < 2:
             return
         if self.model is None:
-            if self.model_factory is not None:
-                self.model = self.model_factory(outcomes, ratings).fit()
-            else:
-                self.model = RewardGP(outcomes, ratings, ard=self.config.ard).fit()
+            self.model = self._new_model(outcomes, ratings).fit()
             return
         # The model is a function of (ratings, previous hyperparameters), so a resumed run
         # rebuilds exactly the same one.
@@ -300,23 +313,27 @@ class ActiveRewardLearner:
         else:
             self.model = self.model.refit(outcomes, ratings)
 
+    def _new_model(self, outcomes: Tensor, ratings: Tensor) -> RewardGP:
+        """An unfitted reward model on ``(outcomes, ratings)``: the same construction a resume repeats."""
+        if self.reward_model is not None:
+            return self.reward_model.new_like(outcomes, ratings)
+        if self.model_factory is not None:
+            return self.model_factory(outcomes, ratings)
+        return RewardGP(outcomes, ratings, ard=self.config.ard)
+
     def _acquisition(self, candidates: Tensor, weights_fn: Any) -> AcquisitionFunction:
-        name = self.config.acquisition
         model = self.model
-        best = incumbent(model, self._training_data()[0])
-        if name in ("pi", "ei", "ucb"):
-            return acquisition_factory(name, beta=self.config.ucb_beta)(model, best)
-        if name == "hedge":
-            return self.hedge.choose(model, self.library.outcomes[candidates], best)
-        if name == "epd":
+        if self.config.mode == "random":
+            return _RandomScores(model, self.generator)
+        if self.hedge is not None:
+            return self.hedge.choose(
+                model, self.library.outcomes[candidates], incumbent(model, self._training_data()[0])
+            )
+        if self.acquisition_factory is None:  # expected policy divergence: the loop's own
             return ExpectedPolicyDivergence(
                 model, outcomes=self.library.outcomes[self._batch_indices()], weights_fn=weights_fn
             )
-        if name == "random":
-            return _RandomScores(model, self.generator)
-        if name == "custom":
-            return self.acquisition_factory(model, best)
-        raise AssertionError(name)
+        return self.acquisition_factory(model, incumbent(model, self._training_data()[0]))
 
     def _candidates(self) -> Tensor:
         mask = torch.ones(len(self.library), dtype=torch.bool)
@@ -330,7 +347,7 @@ class ActiveRewardLearner:
         cfg = self.config
         asked = new = 0
         current = (self.library.iterations == self.iteration).nonzero().squeeze(-1)
-        if cfg.acquisition == "all":
+        if cfg.mode == "all":
             todo = current[~self.library.rated[current]]
             new += self._ask(todo, kind="all")
             self._refit()
@@ -378,7 +395,7 @@ class ActiveRewardLearner:
 
     def rewards_for(self, indices: Tensor) -> Tensor:
         """The rewards the policy update uses: the GP mean (the true reward for the oracle)."""
-        if self.config.acquisition == "oracle":
+        if self.config.mode == "oracle":
             return self.task.true_reward(self.rollouts[self.library.rollout_ids[indices]])
         return self.model.predict(self.library.outcomes[indices])[0]
 
@@ -406,7 +423,7 @@ class ActiveRewardLearner:
         def weights_fn(rewards: Tensor) -> Tensor:
             return reps_weights_batch(rewards, weigh_features, epsilon=cfg.epsilon, log_importance=log_importance)
 
-        if cfg.acquisition == "oracle":
+        if cfg.mode == "oracle":
             new, reason = 0, "oracle"
         else:
             _, new, reason = self._reward_update(weights_fn)
@@ -441,7 +458,7 @@ class ActiveRewardLearner:
         numbers and the learning stream is never touched.
         """
         policy = policy or self.policy
-        g = torch.Generator().manual_seed(20_011 + self.seed)
+        g = eval_noise_stream(self.seed)
         features = self.task.context_features(self._eval_contexts)
         with torch.no_grad():
             rollouts = self.task.execute(self._eval_contexts, policy.sample(features, generator=g))
@@ -457,7 +474,7 @@ class ActiveRewardLearner:
             "generator": self.generator.get_state(),
             "policy": (self.policy.weights, self.policy.covariance),
             "library": self.library.state_dict(),
-            "rollouts": self.rollouts,
+            "rollouts": None if self.rollouts is None else self.rollouts.state_dict(),
             "model": None if self.model is None else self.model.state_dict(),
             "hedge": None if self.hedge is None else self.hedge.state_dict(),
             "ratings": [asdict(r) for r in self.ratings],
@@ -482,14 +499,10 @@ class ActiveRewardLearner:
         self.generator.set_state(state["generator"])
         self.policy = LinearGaussianPolicy(*state["policy"])
         self.library = OutcomeLibrary.from_state_dict(state["library"])
-        self.rollouts = state["rollouts"]
+        self.rollouts = None if state["rollouts"] is None else Rollouts.from_state_dict(state["rollouts"])
         self.model = None
         if state["model"] is not None:
-            outcomes, ratings = self._training_data()
-            if self.reward_model is None:
-                self.model = RewardGP(outcomes, ratings, ard=self.config.ard)
-            else:
-                self.model = self.reward_model.new_like(outcomes, ratings)
+            self.model = self._new_model(*self._training_data())
             self.model.load_state_dict(state["model"])
             self.model.eval()
         if self.hedge is not None and state["hedge"] is not None:
@@ -501,6 +514,14 @@ class ActiveRewardLearner:
             self.rater.load_state_dict(state["rater"])
         if self.store is not None:
             self.store.verify_library(self.library, iteration=self.iteration)
+
+
+def resolve_acquisition(name: str, *, beta: float = 2.0) -> AcquisitionFactory:
+    """The factory ``(model, best_f) -> AcquisitionFunction`` for an acquisition function's name
+    (BoTorch's analytic ones) or the import path ``module:attribute`` of your own factory."""
+    if ":" in name:
+        return Registry[AcquisitionFactory]("acquisition").get(name)
+    return acquisition_factory(name, beta=beta)
 
 
 def _check_reward_model(model: Any, task: EpisodicTask) -> None:

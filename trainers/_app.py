@@ -226,7 +226,7 @@ def hydra_main(
     *,
     defaults: Mapping[str, Any] | None = None,
     smoke: Mapping[str, Any] | None = None,
-    choices: Mapping[str, Any] | None = None,
+    choices: Callable[[], Mapping[str, Any]] | None = None,
 ) -> None:
     """Run ``run`` on the configuration the command line gives, under Hydra.
 
@@ -237,7 +237,7 @@ def hydra_main(
         defaults: Trainer defaults replacing the dataclass's (e.g. a ``run_dir`` template
             with Hydra interpolations).
         smoke: Overrides applied when ``REWARDGP_SMOKE=1`` (small iteration counts).
-        choices: Allowed values per key, for ``--help``.
+        choices: Allowed values per key, for ``--help`` (called only then).
     """
     import hydra
     from hydra.core.config_store import ConfigStore
@@ -248,7 +248,7 @@ def hydra_main(
 
     argv = sys.argv[1:]
     if "--help" in argv or "-h" in argv:
-        print(usage(name, config_cls, choices={k: tuple(v) for k, v in (choices or {}).items()}))
+        print(usage(name, config_cls, choices={k: tuple(v) for k, v in (choices() if choices else {}).items()}))
         sys.exit(0)
     if os.environ.get("REWARDGP_SMOKE") == "1" and smoke:
         argv = [a for a in argv if a.split("=", 1)[0] not in smoke] + [f"{k}={v}" for k, v in smoke.items()]

@@ -36,4 +36,4 @@ def main(cfg: IOCExperiment) -> IOCRun:
 if __name__ == "__main__":
     choices = {"task": (*IOC_TASKS.names(), "module:attribute"), "reward": REWARDS, "style": STYLES}
     choices["optimal"] = ("local", "global")
-    hydra_main("ioc", IOCExperiment, main, defaults=DEFAULTS, smoke=SMOKE, choices=choices)
+    hydra_main("ioc", IOCExperiment, main, defaults=DEFAULTS, smoke=SMOKE, choices=lambda: choices)

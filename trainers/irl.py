@@ -30,4 +30,6 @@ def main(cfg: IRLExperiment) -> IRLRun:
 
 
 if __name__ == "__main__":
-    hydra_main("irl", IRLExperiment, main, defaults=DEFAULTS, smoke=SMOKE, choices={"method": METHODS, "env": ENVS})
+    hydra_main(
+        "irl", IRLExperiment, main, defaults=DEFAULTS, smoke=SMOKE, choices=lambda: {"method": METHODS, "env": ENVS}
+    )
