@@ -62,3 +62,22 @@ class NoisyRater:
 
     def load_state_dict(self, state):
         self.generator.set_state(state["generator"])
+
+
+def run_toy(task, rater, loop, **experiment):
+    """``rewardgp.experiments.active.run`` on ``task`` and ``rater`` with the loop configuration
+    ``loop`` and the experiment's other fields (``seed``, ``iterations``, ``run_dir``, ...);
+    returns the ``summary.json`` content."""
+    from dataclasses import asdict
+
+    from rewardgp.experiments.active import ActiveExperiment, run
+
+    experiment.setdefault("progress", False)
+    experiment["run_dir"] = str(experiment["run_dir"])
+    reward_model = experiment.pop("reward_model", None)
+    store = experiment.pop("store", None)
+    on_iteration = experiment.pop("on_iteration", None)
+    config = ActiveExperiment(**asdict(loop), task="_toy:ToyTask", **experiment)
+    return run(
+        config, task=task, rater=rater, reward_model=reward_model, store=store, on_iteration=on_iteration
+    ).summary.to_json()

@@ -3,10 +3,10 @@ import math
 
 import pytest
 import torch
-from _toy import NoisyRater, ToyTask
+from _toy import NoisyRater, ToyTask, run_toy
 
 from rewardgp.active import ActiveConfig, ActiveRewardLearner
-from rewardgp.experiment import ratings_to_close, run_experiment
+from rewardgp.experiments.active import ratings_to_close
 
 
 def config(**kw):
@@ -17,7 +17,7 @@ def config(**kw):
 
 def test_the_loop_learns_from_a_few_ratings(tmp_path):
     task = ToyTask()
-    summary = run_experiment(
+    summary = run_toy(
         task, NoisyRater(task), config(), seed=0, iterations=15, run_dir=tmp_path, progress=False, plot_every=0
     )
     assert summary["true_return"] > summary["initial_true_return"] + 0.6 * (
@@ -37,7 +37,7 @@ def test_rewards_come_from_the_model_not_the_true_reward():
     indices = learner.batches[-1][1]
     model_mean = learner.model.predict(learner.library.outcomes[indices])[0]
     assert torch.equal(learner.rewards_for(indices), model_mean)
-    oracle = ActiveRewardLearner(task, None, config(acquisition="oracle"), seed=1)
+    oracle = ActiveRewardLearner(task, None, config(mode="oracle"), seed=1)
     oracle.step()
     assert oracle.num_queries == 0 and oracle.model is None
 
@@ -61,18 +61,17 @@ def test_lambda_rule_controls_how_many_questions():
 
 def test_all_rates_every_rollout():
     task = ToyTask()
-    learner = ActiveRewardLearner(task, NoisyRater(task), config(acquisition="all"), seed=0)
+    learner = ActiveRewardLearner(task, NoisyRater(task), config(mode="all"), seed=0)
     learner.step()
     learner.step()
     assert learner.num_queries == 40 and bool(learner.library.rated.all())
 
 
-@pytest.mark.parametrize("acquisition", ["pi", "ei", "hedge", "epd", "random"])
+@pytest.mark.parametrize("acquisition", ["pi", "log_pi", "ei", "log_ei", "ucb", "hedge", "epd", "random"])
 def test_each_acquisition_runs_and_never_asks_twice(acquisition):
     task = ToyTask()
-    learner = ActiveRewardLearner(
-        task, NoisyRater(task), config(acquisition=acquisition, threshold=0.5, candidates="all"), seed=2
-    )
+    mode = {"mode": "random"} if acquisition == "random" else {"acquisition": acquisition}
+    learner = ActiveRewardLearner(task, NoisyRater(task), config(**mode, threshold=0.5, candidates="all"), seed=2)
     for _ in range(3):
         learner.step()
     ids = [r.rollout_id for r in learner.ratings]
@@ -82,10 +81,10 @@ def test_each_acquisition_runs_and_never_asks_twice(acquisition):
 
 def test_same_seed_same_summary(tmp_path):
     task = ToyTask()
-    a = run_experiment(
+    a = run_toy(
         task, NoisyRater(task), config(), seed=4, iterations=4, run_dir=tmp_path / "a", progress=False, plot_every=0
     )
-    b = run_experiment(
+    b = run_toy(
         task, NoisyRater(task), config(), seed=4, iterations=4, run_dir=tmp_path / "b", progress=False, plot_every=0
     )
     assert (tmp_path / "a" / "summary.json").read_text() == (tmp_path / "b" / "summary.json").read_text()
@@ -99,7 +98,7 @@ class Stop(Exception):
 def test_a_resumed_run_equals_an_uninterrupted_one(tmp_path):
     task = ToyTask()
     cfg = config(acquisition="hedge")
-    run_experiment(
+    run_toy(
         task, NoisyRater(task), cfg, seed=5, iterations=6, run_dir=tmp_path / "straight", progress=False, plot_every=0
     )
 
@@ -108,7 +107,7 @@ def test_a_resumed_run_equals_an_uninterrupted_one(tmp_path):
             raise Stop
 
     with pytest.raises(Stop):
-        run_experiment(
+        run_toy(
             task,
             NoisyRater(task),
             cfg,
@@ -121,9 +120,9 @@ def test_a_resumed_run_equals_an_uninterrupted_one(tmp_path):
         )
     assert not (tmp_path / "stopped" / "summary.json").exists()
     with pytest.raises(ValueError, match="already holds a run; pass resume=true"):
-        run_experiment(task, NoisyRater(task), cfg, seed=5, iterations=6, run_dir=tmp_path / "stopped", progress=False)
+        run_toy(task, NoisyRater(task), cfg, seed=5, iterations=6, run_dir=tmp_path / "stopped", progress=False)
     # A fresh process: new task and rater objects, everything else from the checkpoint.
-    run_experiment(
+    run_toy(
         task,
         NoisyRater(task),
         cfg,
@@ -142,7 +141,7 @@ def test_a_resumed_run_equals_an_uninterrupted_one(tmp_path):
 
 def test_resume_without_a_checkpoint_starts_afresh(tmp_path):
     task = ToyTask()
-    s = run_experiment(
+    s = run_toy(
         task,
         NoisyRater(task),
         config(),
@@ -170,7 +169,11 @@ def test_ratings_to_close():
 
 def test_bad_config():
     with pytest.raises(ValueError, match="acquisition must be one of"):
-        ActiveConfig(acquisition="thompson")
+        ActiveRewardLearner(ToyTask(), None, ActiveConfig(acquisition="thompson"))
+    with pytest.raises(ValueError, match="is a mode of the loop, not an acquisition function: pass mode='all'"):
+        ActiveConfig(acquisition="all")
+    with pytest.raises(ValueError, match="mode must be one of"):
+        ActiveConfig(mode="sometimes")
     with pytest.raises(ValueError, match="candidates must be one of"):
         ActiveConfig(candidates="some")
     with pytest.raises(ValueError, match="threshold must be >= 0"):
@@ -210,9 +213,7 @@ def test_a_custom_acquisition_and_kernel_plug_in():
         seen.append(float(best_f))
         return ProbabilityOfImprovement(model, best_f=best_f)
 
-    custom = ActiveRewardLearner(
-        task, NoisyRater(task), config(acquisition="custom"), seed=3, acquisition_factory=my_pi
-    )
+    custom = ActiveRewardLearner(task, NoisyRater(task), config(acquisition="my_pi"), seed=3, acquisition_factory=my_pi)
     for _ in range(3):
         named.step()
         custom.step()
@@ -234,9 +235,15 @@ def test_a_custom_acquisition_and_kernel_plug_in():
     assert matern.model.outcomes.shape[0] == matern.num_queries
 
 
-def test_custom_acquisition_needs_its_factory():
+def test_an_acquisition_named_by_import_path_plugs_in():
     task = ToyTask()
-    with pytest.raises(ValueError, match="acquisition_factory"):
-        ActiveRewardLearner(task, NoisyRater(task), config(acquisition="custom"))
-    with pytest.raises(ValueError, match="acquisition_factory"):
-        ActiveRewardLearner(task, NoisyRater(task), config(), acquisition_factory=lambda m, f: None)
+    named = ActiveRewardLearner(task, NoisyRater(task), config(acquisition="pi"), seed=3)
+    by_path = ActiveRewardLearner(
+        task, NoisyRater(task), config(acquisition="rewardgp.acquisition.functions:ProbabilityOfImprovement"), seed=3
+    )
+    for _ in range(2):
+        named.step()
+        by_path.step()
+    assert [r.rollout_id for r in by_path.ratings] == [r.rollout_id for r in named.ratings]
+    with pytest.raises(ValueError, match="cannot import 'nowhere'"):
+        ActiveRewardLearner(task, NoisyRater(task), config(acquisition="nowhere:thing"))

@@ -20,10 +20,10 @@ from pathlib import Path
 
 import pytest
 import torch
-from _toy import NoisyRater, ToyTask
+from _toy import NoisyRater, ToyTask, run_toy
 
 from rewardgp.active import ActiveConfig
-from rewardgp.experiment import CHECKPOINT, STORE, run_experiment
+from rewardgp.experiments.active import CHECKPOINT, STORE
 from rewardgp.raters.store import RatingStore
 
 TESTS = Path(__file__).resolve().parent
@@ -35,9 +35,8 @@ import json, os, signal, sys
 sys.path.insert(0, sys.argv[1])
 import torch
 torch.set_num_threads(1)
-from _toy import NoisyRater, ToyTask
+from _toy import NoisyRater, ToyTask, run_toy
 from rewardgp.active import ActiveConfig
-from rewardgp.experiment import run_experiment
 
 run_dir, log, kill_unsaved, config, seed, iterations = sys.argv[2], sys.argv[3], sys.argv[4] == "1", json.loads(sys.argv[5]), int(sys.argv[6]), int(sys.argv[7])
 checkpoint = os.path.join(run_dir, "checkpoint.pt")
@@ -69,8 +68,9 @@ class LoggingRater(NoisyRater):
 
 
 task = ToyTask()
+os.makedirs(run_dir, exist_ok=True)  # every start resumes, the first one too
 print("ready", flush=True)
-run_experiment(task, LoggingRater(task), ActiveConfig(**config), seed=seed, iterations=iterations,
+run_toy(task, LoggingRater(task), ActiveConfig(**config), seed=seed, iterations=iterations,
                run_dir=run_dir, resume=True, progress=False, plot_every=0)
 print("done", flush=True)
 """
@@ -91,7 +91,7 @@ def test_sigkill_at_random_moments_loses_nothing_and_asks_nothing_twice(tmp_path
     # The uninterrupted run (in this process: the same code, one thread, the same numbers).
     task = ToyTask()
     start = time.perf_counter()
-    run_experiment(
+    run_toy(
         task,
         NoisyRater(task),
         ActiveConfig(**CONFIG),
@@ -184,5 +184,5 @@ def test_a_fresh_run_refuses_a_directory_that_holds_ratings(tmp_path):
         store.record_rollouts(task.execute(torch.zeros(1, 1, dtype=torch.float64), torch.zeros(1, 3, dtype=torch.float64)),
                               rollout_ids=[0], iteration=0)  # fmt: skip
     with pytest.raises(ValueError, match="already holds a run; pass resume=true"):
-        run_experiment(task, NoisyRater(task), ActiveConfig(**CONFIG), seed=0, iterations=1, run_dir=tmp_path,
+        run_toy(task, NoisyRater(task), ActiveConfig(**CONFIG), seed=0, iterations=1, run_dir=tmp_path,
                        resume=False, progress=False, oracle=False, plot_every=0)  # fmt: skip

@@ -184,7 +184,7 @@ class ActiveSummary:
         task: The task's name.
         rater: The rater's name.
         model: The reward model's name.
-        experiment: The whole configuration.
+        experiment: The configuration, less how it was run and shown (run_dir, progress, ...).
     """
 
     acquisition: str
@@ -378,6 +378,7 @@ def run(
     acquisition_factory: AcquisitionFactory | None = None,
     model_factory: Callable[[Tensor, Tensor], RewardGP] | None = None,
     store: RatingStore | None = None,
+    reward_model: RewardGP | None = None,
     on_iteration: Callable[[ActiveRewardLearner, IterationStats], None] | None = None,
 ) -> ActiveResult:
     """A full run: the learner, the oracle with the same seed, ``summary.json``.
@@ -398,6 +399,7 @@ def run(
         model_factory: Your own reward model ``(outcomes, ratings) -> RewardGP`` (unfitted);
             ``None``: ``config.model``. A resumed run rebuilds its model through it.
         store: The rating store (default: ``run_dir/ratings.sqlite``, opened and closed here).
+        reward_model: A fitted reward model to start from instead of loading ``config.reward_model``.
         on_iteration: Called after each learner iteration, after its checkpoint.
 
     Raises:
@@ -414,8 +416,10 @@ def run(
     with RunDirectory(run_dir, resume=config.resume) as directory:
         check_binding(directory, config.bound())
         task = make_task(config) if task is None else task
-        rater = make_rater(config, task) if rater is None else rater
-        reward_model = None if config.reward_model is None else load_reward_model(config.reward_model)
+        own_rater = rater is None  # a rater given is started and closed by its owner
+        rater = make_rater(config, task) if own_rater else rater
+        if reward_model is None and config.reward_model is not None:
+            reward_model = load_reward_model(config.reward_model)
         if model_factory is None and reward_model is None:
             model_factory = model_factory_of(config)
         loop = config.loop()
@@ -426,7 +430,7 @@ def run(
             if on_iteration is not None:
                 on_iteration(learner, stats)
 
-        human = hasattr(rater, "start") and hasattr(rater, "close")
+        human = own_rater and hasattr(rater, "start") and hasattr(rater, "close")
         own_store = store is None
         store = RatingStore(run_dir / STORE) if own_store else store
         try:
@@ -544,7 +548,7 @@ def _summarize(
         task=config.task,
         rater=config.rater,
         model=config.model,
-        experiment=asdict(config),
+        experiment={k: v for k, v in asdict(config).items() if k not in UNBOUND_KEYS - {"iterations"}},
     )
 
 

@@ -7,10 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from _toy import ToyTask
+from _toy import ToyTask, run_toy
 
 from rewardgp.active import ActiveConfig
-from rewardgp.experiment import run_experiment
 from rewardgp.raters.human import RaterClosed
 from rewardgp.raters.store import RatingStore
 from rewardgp.raters.terminal import TerminalRater
@@ -102,7 +101,7 @@ def test_a_run_rated_at_the_terminal(tmp_path):
 
     cfg = ActiveConfig(rollouts_per_iteration=10, eval_rollouts=10, threshold=0.3, max_queries_per_iteration=2)
     out = io.StringIO()
-    summary = run_experiment(
+    summary = run_toy(
         task,
         TerminalRater(read_line=read_line, output=out),
         cfg,

@@ -9,6 +9,7 @@ import re
 import shutil
 import threading
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +17,8 @@ import pytest
 import torch
 
 from rewardgp.active import ActiveConfig
-from rewardgp.experiment import run_experiment
+from rewardgp.experiments.active import ActiveExperiment
+from rewardgp.experiments.active import run as run_active
 from rewardgp.raters.store import RatingStore
 from rewardgp.raters.web import STATIC, WebRater, is_loopback
 from rewardgp.tasks.base import Rollouts
@@ -262,8 +264,8 @@ def test_a_person_rates_a_short_real_run_in_chromium(tmp_path, chromium):
     from selenium.webdriver.common.by import By
     from selenium.webdriver.support.ui import WebDriverWait
 
+    from rewardgp.experiments.registry import marker_legend
     from rewardgp.tasks.via_point import ViaPointTask
-    from trainers.active_reward import marker_legend
 
     driver = chromium
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
@@ -295,10 +297,9 @@ def test_a_person_rates_a_short_real_run_in_chromium(tmp_path, chromium):
 
     def learner_thread():
         try:
-            run["summary"] = run_experiment(
-                task, rater, config, seed=0, iterations=2, run_dir=tmp_path, oracle=False,
-                progress=False, plot_every=0, on_iteration=keep,
-            )  # fmt: skip
+            experiment = ActiveExperiment(**asdict(config), seed=0, iterations=2, run_dir=str(tmp_path), oracle=False,
+                                          progress=False, plot_every=0)  # fmt: skip
+            run["summary"] = run_active(experiment, task=task, rater=rater, on_iteration=keep).summary.to_json()
         except BaseException as err:
             run["error"] = err
 
@@ -405,9 +406,10 @@ def test_a_person_rates_a_short_real_run_in_chromium(tmp_path, chromium):
 def test_the_trainer_makes_the_human_raters(tmp_path):
     from _toy import ToyTask
 
+    from rewardgp.experiments.active import ActiveExperiment as ActiveRewardTrainerConfig
+    from rewardgp.experiments.registry import make_rater
     from rewardgp.raters.human import RatingScale
     from rewardgp.raters.terminal import TerminalRater
-    from trainers.active_reward import ActiveRewardTrainerConfig, make_rater
 
     task = ToyTask()
     web = make_rater(ActiveRewardTrainerConfig(rater="web", port=0, run_dir=str(tmp_path)), task)
@@ -420,7 +422,7 @@ def test_the_trainer_makes_the_human_raters(tmp_path):
     remote = make_rater(ActiveRewardTrainerConfig(rater="web", host="0.0.0.0", allow_remote=True), task)
     assert remote.token is not None
     with pytest.raises(ValueError, match="rater must be one of"):
-        make_rater(ActiveRewardTrainerConfig(rater="telepathy"), task)
+        ActiveRewardTrainerConfig(rater="telepathy")
 
 
 def test_a_stale_page_is_told_its_question_is_closed(asking, chromium):
