@@ -7,7 +7,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from rewardgp.irl.mdp import TabularMDP
+from rewardgp._checks import as_index_tensor, as_int
+from rewardgp.irl.mdp import TabularMDP, check_distribution
 from rewardgp.irl.soft_vi import check_policy
 
 
@@ -16,7 +17,8 @@ class Demonstration:
     """``N`` demonstrated trajectories of ``T`` steps each.
 
     Attributes:
-        states: ``N x T`` integer tensor, ``states[i, t] = s_it``.
+        states: ``N x T`` integer tensor, ``states[i, t] = s_it`` (numpy integer arrays and
+            nested lists of ints are converted to ``int64``; floats are refused, never rounded).
         actions: ``N x T`` integer tensor, the action taken in ``s_it``.
     """
 
@@ -24,23 +26,26 @@ class Demonstration:
     actions: Tensor
 
     def __post_init__(self) -> None:
+        checked = {}
         for name in ("states", "actions"):
-            value = getattr(self, name)
-            if not isinstance(value, Tensor) or value.is_floating_point() or value.dtype == torch.bool:
-                raise ValueError(f"{name} must be an integer tensor; got {getattr(value, 'dtype', type(value))}")
+            value = as_index_tensor(name, getattr(self, name))
             if value.dim() != 2:
                 raise ValueError(f"{name} must have shape N x T; got {tuple(value.shape)}")
             if (value < 0).any():
-                raise ValueError(f"{name} must be non-negative indices")
-        if self.states.shape != self.actions.shape:
+                raise ValueError(f"{name} must be non-negative indices; got {int(value.min())}")
+            checked[name] = value
+        states, actions = checked["states"], checked["actions"]
+        if states.shape != actions.shape:
             raise ValueError(
-                f"states and actions must have the same shape N x T; got {tuple(self.states.shape)} and "
-                f"{tuple(self.actions.shape)}"
+                f"states and actions must have the same shape N x T; got {tuple(states.shape)} and "
+                f"{tuple(actions.shape)}"
             )
-        if self.states.numel() == 0:
+        if states.device != actions.device:
+            raise ValueError(f"states and actions must be on one device; got {states.device} and {actions.device}")
+        if states.numel() == 0:
             raise ValueError("a Demonstration needs at least one step")
-        object.__setattr__(self, "states", self.states.long())
-        object.__setattr__(self, "actions", self.actions.long())
+        object.__setattr__(self, "states", states)
+        object.__setattr__(self, "actions", actions)
 
     @property
     def num_trajectories(self) -> int:
@@ -92,16 +97,16 @@ def sample_demonstrations(
     Args:
         mdp: The MDP.
         policy: ``S x A`` action probabilities.
-        num_trajectories: ``N``.
-        horizon: ``T``, steps per trajectory.
+        num_trajectories: ``N``, a positive integer (Python or numpy).
+        horizon: ``T``, steps per trajectory, a positive integer (Python or numpy).
         generator: The source of randomness (sampling runs on the CPU).
         initial: ``S`` start distribution; uniform over states by default, as the toolkit.
 
     Returns:
         A :class:`Demonstration` with ``N x T`` states and actions.
     """
-    if num_trajectories < 1 or horizon < 1:
-        raise ValueError(f"num_trajectories and horizon must be >= 1; got {num_trajectories} and {horizon}")
+    num_trajectories = as_int("num_trajectories", num_trajectories, minimum=1)
+    horizon = as_int("horizon", horizon, minimum=1)
     policy = check_policy(mdp, policy)
     if policy.dim() != 2:
         raise ValueError(f"policy must be one S x A table; got shape {tuple(policy.shape)}")
@@ -111,6 +116,7 @@ def sample_demonstrations(
     if initial is None:
         start = torch.randint(0, mdp.num_states, (num_trajectories,), generator=generator)
     else:
+        initial = check_distribution("initial", initial, num_states=mdp.num_states, like=mdp.probabilities)
         start = torch.multinomial(initial.detach().cpu().double(), num_trajectories, True, generator=generator)
     states = torch.empty(num_trajectories, horizon, dtype=torch.long)
     actions = torch.empty(num_trajectories, horizon, dtype=torch.long)

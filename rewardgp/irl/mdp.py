@@ -17,10 +17,20 @@ from __future__ import annotations
 import warnings
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 from torch import Tensor
 
-from rewardgp._checks import as_tensor, check_finite
+from rewardgp._checks import (
+    SUM_ULPS,
+    as_index_tensor,
+    as_int,
+    as_real,
+    as_tensor,
+    check_finite,
+    coarser,
+    sum_tolerance,
+)
 
 
 @dataclass(frozen=True, eq=False)
@@ -35,7 +45,10 @@ class TabularMDP:
             that action ``a`` can lead to from ``s``. Repeats are allowed (their
             probabilities add up); padding entries may point anywhere with probability 0.
         probabilities: ``S x A x K`` floating tensor; ``P(successors[s, a, k] | s, a)``.
-            Its dtype and device are the MDP's: rewards and policies must match them.
+            Its dtype and device are the MDP's: rewards and policies must match them. Each
+            row must sum to 1 within what rounding to this dtype leaves
+            (:func:`~rewardgp._checks.sum_tolerance` of its ``K`` terms); rows rounded to a
+            coarser dtype (a float32 matrix cast to float64) go through :func:`renormalize_rows`.
         discount: ``gamma`` in ``[0, 1]``; 1 only for finite-horizon use.
         initial: ``S`` initial state distribution (uniform when not given).
     """
@@ -48,11 +61,7 @@ class TabularMDP:
     _backward: Tensor = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        successors = self.successors
-        if not isinstance(successors, Tensor):
-            raise ValueError(f"successors must be an integer tensor; got {type(successors).__name__}")
-        if successors.is_floating_point() or successors.is_complex() or successors.dtype == torch.bool:
-            raise ValueError(f"successors must be an integer tensor; got {successors.dtype}")
+        successors = as_index_tensor("successors", self.successors)
         if successors.dim() != 3:
             raise ValueError(f"successors must have 3 dimensions (S x A x K); got shape {tuple(successors.shape)}")
         probabilities = as_tensor("probabilities", self.probabilities, ndim=3)
@@ -79,48 +88,56 @@ class TabularMDP:
                 f"successors must be states in [0, {num_states}); got {int(successors[s, a, k])} "
                 f"for (state {s}, action {a}, entry {k})"
             )
-        if (probabilities < 0).any():
-            s, a, k = (int(i) for i in (probabilities < 0).nonzero()[0])
-            raise ValueError(
-                f"probabilities must be non-negative; got {probabilities[s, a, k].item()} "
-                f"for (state {s}, action {a}, entry {k})"
-            )
-        totals = probabilities.sum(-1)
-        slack = 1e-5 if probabilities.dtype in (torch.float16, torch.bfloat16, torch.float32) else 1e-9
-        off = (totals - 1).abs() > slack * probabilities.shape[2]
-        if off.any():
-            s, a = (int(i) for i in off.nonzero()[0])
-            raise ValueError(
-                f"probabilities must sum to 1 for each (state, action); (state {s}, action {a}) sums to "
-                f"{totals[s, a].item()}"
-            )
-        discount = float(self.discount)
-        if not 0.0 <= discount <= 1.0:
-            raise ValueError(f"discount must lie in [0, 1]; got {self.discount}")
+        _check_non_negative("probabilities", probabilities, "entry")
+        _check_rows_sum_to_one(probabilities)
+        discount = as_real("discount", self.discount, minimum=0.0, maximum=1.0)
         if self.initial is None:
             initial = torch.full(
                 (num_states,), 1.0 / num_states, dtype=probabilities.dtype, device=probabilities.device
             )
         else:
             initial = check_distribution("initial", self.initial, num_states=num_states, like=probabilities)
-        object.__setattr__(self, "successors", successors.long())
+        object.__setattr__(self, "successors", successors)
         object.__setattr__(self, "probabilities", probabilities)
         object.__setattr__(self, "discount", discount)
         object.__setattr__(self, "initial", initial)
-        forward, backward = _csr_pair(successors.long(), probabilities)
+        forward, backward = _csr_pair(successors, probabilities)
         object.__setattr__(self, "_forward", forward)
         object.__setattr__(self, "_backward", backward)
 
     @classmethod
-    def from_dense(cls, transitions: Tensor, *, discount: float, initial: Tensor | None = None) -> TabularMDP:
-        """Build from a dense ``S x A x S`` array ``P(s' | s, a)`` (small MDPs, tests).
+    def from_dense(
+        cls,
+        transitions: Tensor,
+        *,
+        discount: float,
+        initial: Tensor | None = None,
+        renormalize: bool = False,
+    ) -> TabularMDP:
+        """Build from a dense ``S x A x S`` array ``P(s' | s, a)`` (small MDPs, tests, seals' matrices).
 
         ``K`` is the largest number of successors of any pair; shorter rows are padded
         with probability 0.
+
+        Args:
+            transitions: ``S x A x S`` non-negative probabilities, each ``(s, a)`` row summing to 1.
+            discount: ``gamma`` in ``[0, 1]``.
+            initial: ``S`` initial distribution; uniform when not given.
+            renormalize: Divide each row by its sum first, for rows that were rounded to
+                float32 and cast up (seals' matrices: rows of a float32 matrix read as float64
+                sum to ``1 +- 4e-8``, which float64's tolerance refuses). Rows off by more than
+                float32 rounding, and negative entries, are still refused (see
+                :func:`renormalize_rows`).
         """
         transitions = as_tensor("transitions", transitions, ndim=3)
         if transitions.shape[0] != transitions.shape[2]:
             raise ValueError(f"transitions must have shape S x A x S; got {tuple(transitions.shape)}")
+        if not transitions.is_floating_point():
+            raise ValueError(f"transitions must be floating point; got {transitions.dtype}")
+        check_finite("transitions", transitions)
+        _check_non_negative("transitions", transitions, "next state")
+        if renormalize:
+            transitions = renormalize_rows(transitions)
         width = max(int((transitions > 0).sum(-1).max()), 1)
         probabilities, successors = torch.topk(transitions, width, dim=-1)
         return cls(successors, probabilities, discount, initial)
@@ -146,13 +163,17 @@ class TabularMDP:
         return self.probabilities.device
 
     def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> TabularMDP:
-        """A copy on another device and/or with another floating dtype."""
-        return TabularMDP(
-            self.successors.to(device),
-            self.probabilities.to(device=device, dtype=dtype),
-            self.discount,
-            self.initial.to(device=device, dtype=dtype),
-        )
+        """A copy on another device and/or with another floating dtype.
+
+        Cast to a finer dtype (float32 to float64), rows keep the old dtype's rounding, which
+        the new one's tolerance refuses: they are renormalised (:func:`renormalize_rows`).
+        """
+        probabilities = self.probabilities.to(device=device, dtype=dtype)
+        initial = self.initial.to(device=device, dtype=dtype)
+        if probabilities.is_floating_point() and torch.finfo(probabilities.dtype).eps < torch.finfo(self.dtype).eps:
+            probabilities = renormalize_rows(probabilities, precision=self.dtype)
+            initial = renormalize_rows(initial, precision=self.dtype)
+        return TabularMDP(self.successors.to(device), probabilities, self.discount, initial)
 
     def with_initial(self, initial: Tensor) -> TabularMDP:
         """The same MDP with another initial distribution ``S``."""
@@ -218,19 +239,69 @@ class TabularMDP:
 
 
 def check_distribution(name: str, value: object, *, num_states: int, like: Tensor) -> Tensor:
-    """Validate a probability vector over ``num_states`` states with ``like``'s dtype and device."""
+    """Validate a probability vector over ``num_states`` states; return it in ``like``'s dtype and device.
+
+    The sum may be off 1 by what rounding to the coarser of the given dtype and ``like``'s
+    leaves (:func:`~rewardgp._checks.sum_tolerance` of ``num_states`` terms); a list is read
+    in ``like``'s dtype.
+    """
+    if not isinstance(value, Tensor | np.ndarray):
+        value = as_tensor(name, value, ndim=1, dtype=like.dtype)
     value = as_tensor(name, value, ndim=1)
     if value.shape[0] != num_states:
         raise ValueError(f"{name} must have {num_states} entries (one per state); got {value.shape[0]}")
+    precision = coarser(value.dtype, like.dtype)
     value = value.to(dtype=like.dtype, device=like.device)
     check_finite(name, value)
     if (value < 0).any():
         index = int((value < 0).nonzero()[0])
         raise ValueError(f"{name} must be non-negative; got {value[index].item()} at state {index}")
     total = float(value.sum())
-    if abs(total - 1.0) > 1e-6:
-        raise ValueError(f"{name} must sum to 1; got {total}")
+    slack = sum_tolerance(precision, num_states)
+    if not abs(total - 1.0) <= slack:
+        raise ValueError(f"{name} must sum to 1 (within {slack:.1e} for {precision}); got {total}")
     return value
+
+
+def renormalize_rows(probabilities: Tensor, *, precision: torch.dtype = torch.float32) -> Tensor:
+    """Probabilities divided by their row sums (last dimension), for rows off 1 by rounding only.
+
+    The explicit step for data rounded to a coarser dtype than it is used in: rows of a
+    float32 matrix cast to float64 sum to ``1 +- 4e-8``, within float32's rounding but far
+    outside float64's. A row may be off by at most ``sum_tolerance(precision, n)`` for its
+    ``n`` positive entries (4.3e-6 for 5 entries in float32; see
+    :func:`~rewardgp._checks.sum_tolerance`); a row further off (a sum of 0.9) is wrong data,
+    not rounding, and is refused, as are negative and non-finite entries.
+
+    Args:
+        probabilities: ``... x K`` non-negative rows.
+        precision: The dtype the rows were rounded to; the coarser of it and the tensor's own
+            dtype sets the allowed error.
+
+    Returns:
+        ``... x K`` rows that sum to 1 in the tensor's dtype.
+    """
+    probabilities = as_tensor("probabilities", probabilities)
+    if not probabilities.is_floating_point() or probabilities.dim() == 0:
+        raise ValueError(
+            f"probabilities must be a floating tensor of rows; got {probabilities.dtype}, "
+            f"shape {tuple(probabilities.shape)}"
+        )
+    check_finite("probabilities", probabilities)
+    if (probabilities < 0).any():
+        index = tuple(int(i) for i in (probabilities < 0).nonzero()[0])
+        raise ValueError(f"probabilities must be non-negative; got {probabilities[index].item()} at index {index}")
+    totals = probabilities.sum(-1, keepdim=True)
+    eps = torch.finfo(coarser(precision, probabilities.dtype)).eps
+    slack = SUM_ULPS * eps * (probabilities > 0).sum(-1, keepdim=True).clamp_min(1).to(totals.dtype).sqrt()
+    off = (totals - 1).abs() > slack
+    if off.any():
+        index = tuple(int(i) for i in off.nonzero()[0][:-1])
+        raise ValueError(
+            f"only rows off 1 by rounding can be renormalised (by {float(slack[index]):.1e} for "
+            f"{coarser(precision, probabilities.dtype)}); the row at {index} sums to {totals[index].item()}"
+        )
+    return probabilities / totals
 
 
 def random_mdp(
@@ -246,7 +317,10 @@ def random_mdp(
     with Dirichlet(1, ..., 1) probabilities (the recipe of seals' ``RandomTransitionEnv``,
     after Sutton's random MDPs), with a uniform initial distribution.
     """
-    if num_states < branch_factor or branch_factor < 1:
+    num_states = as_int("num_states", num_states, minimum=1)
+    num_actions = as_int("num_actions", num_actions, minimum=1)
+    branch_factor = as_int("branch_factor", branch_factor, minimum=1)
+    if num_states < branch_factor:
         raise ValueError(f"need 1 <= branch_factor <= num_states; got {branch_factor} and {num_states}")
     pairs = num_states * num_actions
     counts = torch.randint(1, branch_factor + 1, (pairs,), generator=generator)
@@ -269,6 +343,39 @@ def random_mdp(
         probabilities.view(num_states, num_actions, branch_factor),
         discount,
     )
+
+
+def _check_non_negative(name: str, probabilities: Tensor, last: str) -> None:
+    """Raise naming the first negative entry of ``S x A x n`` probabilities (``last`` names ``n``)."""
+    negative = probabilities < 0
+    if negative.any():
+        s, a, k = (int(i) for i in negative.nonzero()[0])
+        raise ValueError(
+            f"{name} must be non-negative; got {probabilities[s, a, k].item()} for (state {s}, action {a}, {last} {k})"
+        )
+
+
+def _check_rows_sum_to_one(probabilities: Tensor) -> None:
+    """Raise naming the first ``(s, a)`` whose probabilities do not sum to 1 within rounding."""
+    totals = probabilities.sum(-1)
+    slack = sum_tolerance(probabilities.dtype, probabilities.shape[-1])
+    off = (totals - 1).abs() > slack
+    if off.any():
+        s, a = (int(i) for i in off.nonzero()[0])
+        total = totals[s, a].item()
+        hint = ""
+        if (
+            abs(total - 1) <= sum_tolerance(torch.float32, probabilities.shape[-1])
+            and probabilities.dtype != torch.float32
+        ):
+            hint = (
+                "; rows rounded to float32 (a float32 matrix cast up) can be rescaled explicitly with "
+                "renormalize_rows(probabilities) or TabularMDP.from_dense(..., renormalize=True)"
+            )
+        raise ValueError(
+            f"probabilities must sum to 1 for each (state, action) (within {slack:.1e} for {probabilities.dtype}); "
+            f"(state {s}, action {a}) sums to {total}{hint}"
+        )
 
 
 def _csr_pair(successors: Tensor, probabilities: Tensor) -> tuple[Tensor, Tensor]:

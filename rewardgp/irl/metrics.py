@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from rewardgp._checks import as_tensor
 from rewardgp.irl.mdp import TabularMDP, check_distribution
 from rewardgp.irl.soft_vi import policy_evaluation, soft_value_iteration, state_action_reward, value_iteration
 
@@ -42,8 +43,10 @@ def expected_value_difference(
         else check_distribution("initial", initial, num_states=mdp.num_states, like=mdp.probabilities)
     )
     with torch.no_grad():
-        r_true = state_action_reward(mdp, true_reward.detach())
-        r_learned = state_action_reward(mdp, learned_reward.detach())
+        r_true = state_action_reward(mdp, as_tensor("true_reward", true_reward).detach(), name="true_reward")
+        r_learned = state_action_reward(
+            mdp, as_tensor("learned_reward", learned_reward).detach(), name="learned_reward"
+        )
         if soft:
             best, learned = soft_value_iteration(mdp, r_true).policy, soft_value_iteration(mdp, r_learned).policy
         else:

@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from rewardgp._checks import as_tensor, check_finite, check_like
+from rewardgp._checks import as_int, as_real, as_tensor, check_finite, check_like
 from rewardgp.irl.mdp import TabularMDP
 
 DEFAULT_TOLERANCE = 1e-8
@@ -113,12 +113,21 @@ class HardSolution:
     converged: bool
 
 
-def state_action_reward(mdp: TabularMDP, reward: Tensor) -> Tensor:
-    """``reward`` as ``... x S x A``: a state reward ``... x S`` is repeated over actions."""
-    reward = as_tensor("reward", reward)
+def state_action_reward(mdp: TabularMDP, reward: Tensor, *, name: str = "reward") -> Tensor:
+    """``reward`` as ``... x S x A``: a state reward ``... x S`` is repeated over actions.
+
+    Non-finite rewards are refused whether or not they require grad (the check reads the
+    detached values once per call: one pass over the reward, not one per sweep).
+
+    Args:
+        mdp: The MDP whose dtype and device the reward must have.
+        reward: ``... x S`` or ``... x S x A`` rewards.
+        name: The argument's name, used in error messages.
+    """
+    reward = as_tensor(name, reward)
     if reward.dtype != mdp.dtype or reward.device != mdp.device:
         raise ValueError(
-            f"reward must have the MDP's dtype and device ({mdp.dtype}, {mdp.device}); "
+            f"{name} must have the MDP's dtype and device ({mdp.dtype}, {mdp.device}); "
             f"got {reward.dtype}, {reward.device}"
         )
     if reward.dim() >= 2 and tuple(reward.shape[-2:]) == (mdp.num_states, mdp.num_actions):
@@ -127,11 +136,10 @@ def state_action_reward(mdp: TabularMDP, reward: Tensor) -> Tensor:
         out = reward.unsqueeze(-1).expand(*reward.shape, mdp.num_actions)
     else:
         raise ValueError(
-            f"reward must have shape ... x S or ... x S x A with S = {mdp.num_states}, A = {mdp.num_actions}; "
+            f"{name} must have shape ... x S or ... x S x A with S = {mdp.num_states}, A = {mdp.num_actions}; "
             f"got {tuple(reward.shape)}"
         )
-    if not reward.requires_grad:
-        check_finite("reward", reward)
+    check_finite(name, reward.detach())
     return out
 
 
@@ -162,6 +170,7 @@ def soft_value_iteration(
         A :class:`SoftSolution`; gradients flow from all its tensors to ``reward``.
     """
     _check_discounted(mdp)
+    tolerance, max_iterations = _check_limits(tolerance, max_iterations)
     r = state_action_reward(mdp, reward)
     v0 = _initial_values(mdp, r, initial_values)
     if implicit:
@@ -178,7 +187,7 @@ def soft_value_iteration(
             accelerate=False,
         )
     q = r + mdp.discount * mdp.expected(values)
-    log_policy = q - torch.logsumexp(q, -1, keepdim=True)
+    log_policy = _log_normalize(q.transpose(-1, -2)).transpose(-1, -2)
     return SoftSolution(values=values, q_values=q, log_policy=log_policy, iterations=iterations, converged=converged)
 
 
@@ -191,7 +200,7 @@ def soft_value_iteration_finite(mdp: TabularMDP, reward: Tensor, *, horizon: int
     forward in time (see :class:`_FiniteSoftSweeps`), so neither direction keeps per-step
     temporaries alive.
     """
-    _check_horizon(horizon)
+    horizon = _check_horizon(horizon)
     r = state_action_reward(mdp, reward).transpose(-1, -2)  # action-major: ... x A x S
     log_policy, values = _FiniteSoftSweeps.apply(r, mdp, horizon)
     return FiniteSoftSolution(values=values, log_policy=log_policy.transpose(-1, -2))
@@ -210,8 +219,9 @@ def value_iteration(
     ``stdvalueiteration``. Not differentiable (the greedy policy is piecewise constant).
     """
     _check_discounted(mdp)
+    tolerance, max_iterations = _check_limits(tolerance, max_iterations)
     with torch.no_grad():
-        r = state_action_reward(mdp, reward.detach())
+        r = state_action_reward(mdp, reward).detach()
         v0 = torch.zeros(r.shape[:-1], dtype=r.dtype, device=r.device)
         r_by_action = r.transpose(-1, -2).contiguous()
         values, iterations, converged = _iterate_values(
@@ -250,6 +260,7 @@ def policy_evaluation(
         ``... x S`` values, differentiable in ``reward`` and ``policy`` (implicitly).
     """
     _check_discounted(mdp)
+    tolerance, max_iterations = _check_limits(tolerance, max_iterations)
     policy = check_policy(mdp, policy)
     r = state_action_reward(mdp, reward)
     r_pi = (policy * r).sum(-1)
@@ -268,7 +279,7 @@ def policy_evaluation_finite(mdp: TabularMDP, reward: Tensor, policy: Tensor, *,
     Returns:
         ``... x T x S`` values.
     """
-    _check_horizon(horizon)
+    horizon = _check_horizon(horizon)
     policy = _policy_per_step(mdp, policy, horizon)
     r = state_action_reward(mdp, reward)
     value = torch.zeros(r.shape[:-1], dtype=r.dtype, device=r.device)
@@ -305,6 +316,7 @@ def state_visitation(
         ``... x S`` visitation, differentiable in ``policy`` and ``initial`` (implicitly).
     """
     _check_discounted(mdp)
+    tolerance, max_iterations = _check_limits(tolerance, max_iterations)
     policy = check_policy(mdp, policy)
     b = mdp.initial if initial is None else _check_start(mdp, initial)
     batch = torch.broadcast_shapes(policy.shape[:-2], b.shape[:-1])
@@ -335,7 +347,7 @@ def state_visitation_finite(
     Returns:
         ``... x T x S``.
     """
-    _check_horizon(horizon)
+    horizon = _check_horizon(horizon)
     if isinstance(policy, FiniteSoftSolution):
         steps = policy.log_policy
         if steps.dim() < 3 or tuple(steps.shape[-3:]) != (horizon, mdp.num_states, mdp.num_actions):
@@ -354,7 +366,15 @@ def state_visitation_finite(
 
 
 def check_policy(mdp: TabularMDP, policy: Tensor) -> Tensor:
-    """Validate ``... x S x A`` action probabilities (non-negative rows summing to one)."""
+    """Validate ``... x S x A`` action probabilities (non-negative rows summing to one).
+
+    A row may be off 1 by ``sqrt(eps)`` of the MDP's dtype (1.5e-8 in float64, 3.5e-4 in
+    float32). A policy computed as ``exp(Q - V)`` carries the rounding of ``V``, about
+    ``eps |V|``, in every row's sum, so a tolerance of a few ulps would refuse a correct
+    policy whenever values are large (``|V|`` of 300 leaves 1.5e-5 in float32); ``sqrt(eps)``
+    accepts ``|V|`` up to ``1 / sqrt(eps)`` and still refuses any table that is not a policy.
+    The solvers' own policies are normalised to a few ulps whatever ``|V|``.
+    """
     policy = as_tensor("policy", policy)
     if policy.dim() < 2 or tuple(policy.shape[-2:]) != (mdp.num_states, mdp.num_actions):
         raise ValueError(
@@ -372,11 +392,16 @@ def check_policy(mdp: TabularMDP, policy: Tensor) -> Tensor:
         # for in page faults, which cost as much as the reductions themselves.
         rows = policy.sum(-1)
         lo, hi = torch.aminmax(rows)
-        if not float(torch.maximum(hi - 1, 1 - lo)) <= 1e-6:
+        slack = math.sqrt(torch.finfo(policy.dtype).eps)
+        if not float(torch.maximum(hi - 1, 1 - lo)) <= slack:
             check_finite("policy", policy)
-            bad = (rows - 1).abs() > 1e-6
+            bad = (rows - 1).abs() > slack
             index = tuple(int(i) for i in bad.nonzero()[0])
-            raise ValueError(f"policy rows must sum to 1; the row at {index} sums to {rows[index].item()}")
+            raise ValueError(
+                f"policy rows must sum to 1 (within {slack:.1e} for {policy.dtype}); the row at {index} sums to "
+                f"{rows[index].item()} (a policy rounded in a coarser dtype can be renormalised: "
+                f"policy / policy.sum(-1, keepdim=True))"
+            )
         # amin, not min: min reduces a permuted view (the solvers' action-major policies) 3-5x slower.
         if float(policy.amin()) < 0:
             raise ValueError(f"policy must be non-negative; got {float(policy.amin())}")
@@ -438,6 +463,18 @@ def _next_gap(previous: float | None, current: float, gap: int, tolerance: float
     rate = (current / previous) ** (1.0 / gap)
     needed = math.log(tolerance / current) / math.log(rate) if rate < 1.0 else 1.0
     return int(min(max(needed * 0.9, 1.0), 32.0))
+
+
+def _log_normalize(q_by_action: Tensor) -> Tensor:
+    """``log pi = Q - logsumexp_a Q`` for action-major ``... x A x S`` action values.
+
+    Computed as ``(Q - max) - log sum exp(Q - max)``: ``Q - logsumexp(Q)`` would round the
+    log-sum-exp to an ulp of ``|V|`` first, and ``exp(log pi)`` would sum to ``1 +- eps |V|``
+    (1.5e-5 in float32 at ``|V| = 300``), which no rounding tolerance can tell from an
+    unnormalised policy. The shift is a constant of the formula, so it carries no gradient.
+    """
+    shifted = q_by_action - q_by_action.amax(-2, keepdim=True).detach()
+    return shifted - shifted.exp().sum(-2, keepdim=True).log()
 
 
 def _policy_expected(mdp: TabularMDP, policy_by_action: Tensor, x: Tensor) -> Tensor:
@@ -591,13 +628,20 @@ class _FiniteSoftSweeps(torch.autograd.Function):
             log_policy = r.new_empty(*batch, horizon, num_actions, num_states)
             values = r.new_empty(*batch, horizon, num_states)
             steps, step_values = log_policy.unbind(-3), values.unbind(-2)
+            exp_q = r.new_empty(*batch, num_actions, num_states)
             for t in reversed(range(horizon)):
                 q = steps[t]
                 if t == horizon - 1:
                     q.copy_(r)  # V_T = 0
                 else:
                     torch.add(r, mdp.expected_by_action(step_values[t + 1]), alpha=mdp.discount, out=q)
-                q.sub_(torch.logsumexp(q, -2, out=step_values[t]).unsqueeze(-2))
+                # logsumexp's own steps, with the shift and the log-sum taken off Q separately
+                # (see _log_normalize): the same passes over memory, and pi_t's rows sum to 1.
+                shift = q.amax(-2, keepdim=True)
+                q.sub_(shift)
+                log_total = torch.sum(torch.exp(q, out=exp_q), -2, keepdim=True).log_()
+                q.sub_(log_total)
+                torch.add(shift.squeeze(-2), log_total.squeeze(-2), out=step_values[t])
         ctx.save_for_backward(log_policy)
         ctx.mdp = mdp
         return log_policy, values
@@ -674,9 +718,16 @@ def _check_discounted(mdp: TabularMDP) -> None:
         )
 
 
-def _check_horizon(horizon: int) -> None:
-    if not isinstance(horizon, int) or horizon < 1:
-        raise ValueError(f"horizon must be a positive integer; got {horizon!r}")
+def _check_horizon(horizon: int) -> int:
+    return as_int("horizon", horizon, minimum=1)
+
+
+def _check_limits(tolerance: float, max_iterations: int) -> tuple[float, int]:
+    """The iterative solvers' stopping rule: a positive finite tolerance, at least one sweep."""
+    return (
+        as_real("tolerance", tolerance, minimum=0.0, exclusive_minimum=True),
+        as_int("max_iterations", max_iterations, minimum=1),
+    )
 
 
 def _check_start(mdp: TabularMDP, initial: Tensor) -> Tensor:
@@ -688,6 +739,7 @@ def _check_start(mdp: TabularMDP, initial: Tensor) -> Tensor:
             f"initial must have the MDP's dtype and device ({mdp.dtype}, {mdp.device}); "
             f"got {initial.dtype}, {initial.device}"
         )
+    check_finite("initial", initial.detach())
     return initial
 
 
@@ -696,8 +748,12 @@ def _initial_values(mdp: TabularMDP, r: Tensor, initial_values: Tensor | None) -
     if initial_values is None:
         return torch.zeros(shape, dtype=r.dtype, device=r.device)
     v0 = as_tensor("initial_values", initial_values).detach()
-    if v0.shape[-1:] != shape[-1:] or v0.dtype != r.dtype:
-        raise ValueError(f"initial_values must have shape {tuple(shape)} and dtype {r.dtype}; got {tuple(v0.shape)}")
+    if v0.shape[-1:] != shape[-1:] or v0.dtype != r.dtype or v0.device != r.device:
+        raise ValueError(
+            f"initial_values must have shape {tuple(shape)}, dtype {r.dtype} and device {r.device}; "
+            f"got {tuple(v0.shape)}, {v0.dtype}, {v0.device}"
+        )
+    check_finite("initial_values", v0)
     return v0.expand(shape).clone()
 
 
