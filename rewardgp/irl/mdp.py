@@ -230,7 +230,13 @@ class TabularMDP:
         return out.t().reshape(*batch, num_states)
 
     def sample_next(self, states: Tensor, actions: Tensor, *, generator: torch.Generator | None = None) -> Tensor:
-        """Draw ``s' ~ P(. | s, a)`` for each pair of equal-shaped integer tensors."""
+        """Draw ``s' ~ P(. | s, a)`` for each pair of equal-shaped integer tensors (or arrays, lists)."""
+        states = _check_indices("states", states, self.num_states).to(self.device)
+        actions = _check_indices("actions", actions, self.num_actions).to(self.device)
+        if states.shape != actions.shape:
+            raise ValueError(
+                f"states and actions must have the same shape; got {tuple(states.shape)} and {tuple(actions.shape)}"
+            )
         probabilities = self.probabilities[states, actions]
         flat = probabilities.reshape(-1, probabilities.shape[-1])
         pick = torch.multinomial(flat.cpu().double(), 1, generator=generator).to(self.device)
@@ -343,6 +349,16 @@ def random_mdp(
         probabilities.view(num_states, num_actions, branch_factor),
         discount,
     )
+
+
+def _check_indices(name: str, value: object, size: int) -> Tensor:
+    """``value`` as an ``int64`` tensor of indices in ``[0, size)``."""
+    indices = as_index_tensor(name, value)
+    if indices.numel():
+        low, high = int(indices.min()), int(indices.max())
+        if low < 0 or high >= size:
+            raise ValueError(f"{name} must lie in [0, {size}); got {low if low < 0 else high}")
+    return indices
 
 
 def _check_non_negative(name: str, probabilities: Tensor, last: str) -> None:

@@ -261,3 +261,21 @@ def test_numpy_mdp_inputs_are_accepted_and_bool_discount_refused(mdp, generator)
     )
     with pytest.raises(ValueError, match="learned_reward must have shape"):
         expected_value_difference(mdp, true, learned[:5])
+
+
+def test_sample_next_takes_arrays_and_refuses_bad_indices(mdp):
+    states, actions = np.array([0, 3, 11]), np.array([2, 0, 1], dtype=np.int32)
+    drawn = mdp.sample_next(states, actions, generator=torch.Generator().manual_seed(2))
+    again = mdp.sample_next(
+        torch.tensor([0, 3, 11]), torch.tensor([2, 0, 1]), generator=torch.Generator().manual_seed(2)
+    )
+    assert torch.equal(drawn, again)
+    assert (mdp.dense()[torch.from_numpy(states), torch.from_numpy(actions).long(), drawn] > 0).all()
+    with pytest.raises(ValueError, match=r"states must hold integers .*; got float64"):
+        mdp.sample_next(np.array([0.0]), [0])
+    with pytest.raises(ValueError, match=r"actions must lie in \[0, 3\); got 3"):
+        mdp.sample_next([0], [3])
+    with pytest.raises(ValueError, match=r"states must lie in \[0, 12\); got -1"):
+        mdp.sample_next([-1], [0])
+    with pytest.raises(ValueError, match="same shape"):
+        mdp.sample_next([0, 1], [0])
