@@ -49,9 +49,9 @@ def test_bad_model_files_are_refused(tmp_path):
         load_reward_model(tmp_path / "other.pt")
     x, y = toy_data()
     state = reward_model_state(RewardGP(x, y))
-    state["class"] = "os.system"
+    state["model"]["name"] = "os:system"
     torch.save(state, tmp_path / "evil.pt")
-    with pytest.raises(ValueError, match="class must be one of"):
+    with pytest.raises(ValueError, match="names the import path 'os:system'"):
         load_reward_model(tmp_path / "evil.pt")
     with pytest.raises(ValueError, match="must be a RewardGP"):
         save_reward_model(torch.nn.Linear(2, 1), tmp_path / "x.pt")

@@ -1,13 +1,22 @@
-"""Reward models: outcomes in, posterior out (BoTorch's ``Model``)."""
+"""Reward models: outcomes in, posterior out (BoTorch's ``Model``).
+
+Models by name: :data:`MODELS` holds the factories (``"gp"``, ``"matern"``, ``"deep_kernel"``
+and your own), :func:`build_model` builds one and records its :class:`ModelSpec`.
+"""
 
 from rewardgp.models.deep_kernel import DeepKernelRewardGP, mlp_feature_extractor
 from rewardgp.models.gp import Hyperparameters, RewardGP, check_outcomes_and_ratings
 from rewardgp.models.kernels import squared_exponential
+from rewardgp.models.registry import MODELS, ModelFactory, ModelSpec, build_model
 
 __all__ = [
+    "MODELS",
     "DeepKernelRewardGP",
     "Hyperparameters",
+    "ModelFactory",
+    "ModelSpec",
     "RewardGP",
+    "build_model",
     "check_outcomes_and_ratings",
     "mlp_feature_extractor",
     "squared_exponential",

@@ -9,15 +9,16 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Sequence
-from typing import Any
 
 import torch
 from gpytorch.distributions import MultivariateNormal
+from gpytorch.kernels import Kernel
 from gpytorch.mlls import ExactMarginalLogLikelihood
 from torch import Tensor, nn
 
 from rewardgp.models.gp import RewardGP
 from rewardgp.models.kernels import squared_exponential
+from rewardgp.models.registry import MODELS, ModelSpec
 
 
 def mlp_feature_extractor(
@@ -34,11 +35,18 @@ def mlp_feature_extractor(
     seed gives the same model. Measured on the 40-d test problem of
     ``tests/models/test_deep_kernel.py``: a tanh on the output, or Glorot's larger initial
     weights, generalise far worse.
+
+    Args:
+        in_dim: The outcome dimension ``d``.
+        out_dim: The feature dimension ``p``.
+        hidden: Hidden layer sizes.
+        generator: Draws the initial weights (``None``: the global generator).
+        dtype: The weights' dtype (the outcomes').
     """
     sizes = [in_dim, *hidden, out_dim]
     layers: list[nn.Module] = []
     for a, b in itertools.pairwise(sizes):
-        linear = nn.Linear(a, b, dtype=dtype)
+        linear = nn.utils.skip_init(nn.Linear, a, b, dtype=dtype)  # no draw from the global generator
         with torch.no_grad():
             bound = 1.0 / a**0.5
             linear.weight.copy_((torch.rand(b, a, generator=generator, dtype=dtype) * 2 - 1) * bound)
@@ -53,19 +61,8 @@ class DeepKernelRewardGP(RewardGP):
     The input transform (``Normalize``) is applied before the network in training as in
     prediction: BoTorch keeps the raw training inputs in train mode, so a ``forward``
     that forgot the transform would train on raw and predict on normalised inputs.
-
-    Args:
-        outcomes: ``n x d`` raw outcomes.
-        ratings: ``n`` ratings.
-        feature_extractor: Any module ``... x d -> ... x p``; default a tanh MLP.
-        feature_dim: ``p`` of the default network.
-        hidden: Hidden sizes of the default network.
-        generator: Seeds the default network's weights.
-        noise_lower: Lower bound of the (standardised) noise variance.
-        normalize_inputs: Apply ``Normalize`` before the network.
-        covar_module: The kernel on the features; default a scaled squared exponential.
-        ard: With the default kernel, one lengthscale per feature.
-        priors: The log-normal prior on the noise (see :class:`RewardGP`).
+    With its default network and kernel it is the model ``"deep_kernel"``
+    (:func:`deep_kernel_reward_gp`) and has a :attr:`~RewardGP.spec`.
     """
 
     def __init__(
@@ -79,10 +76,28 @@ class DeepKernelRewardGP(RewardGP):
         generator: torch.Generator | None = None,
         noise_lower: float = 1e-4,
         normalize_inputs: bool = True,
-        covar_module: Any = None,
+        covar_module: Kernel | None = None,
         ard: bool = True,
         priors: bool = True,
     ) -> None:
+        """A deep-kernel reward GP on ``(outcomes, ratings)``, unfitted (call :meth:`fit`).
+
+        Args:
+            outcomes: ``n x d`` raw outcomes.
+            ratings: ``n`` ratings.
+            feature_extractor: Any module ``... x d -> ... x p``; default a tanh MLP
+                (:func:`mlp_feature_extractor`). A model given its own network or kernel
+                has no :attr:`~RewardGP.spec` (register a factory to save it by name).
+            feature_dim: ``p`` of the default network.
+            hidden: Hidden sizes of the default network.
+            generator: Seeds the default network's weights.
+            noise_lower: Lower bound of the (standardised) noise variance.
+            normalize_inputs: Apply ``Normalize`` before the network.
+            covar_module: The kernel on the ``p`` features; default a scaled squared exponential.
+            ard: With the default kernel, one lengthscale per feature.
+            priors: The log-normal prior on the noise (see :class:`RewardGP`).
+        """
+        default_parts = feature_extractor is None and covar_module is None
         outcomes = torch.as_tensor(outcomes)
         if feature_extractor is None:
             if outcomes.dim() != 2:
@@ -104,6 +119,28 @@ class DeepKernelRewardGP(RewardGP):
         )
         self.feature_extractor = feature_extractor
         self._config.update(feature_extractor=feature_extractor, feature_dim=feature_dim, hidden=tuple(hidden))
+        if default_parts and type(self) is DeepKernelRewardGP:
+            self.spec = ModelSpec(
+                "deep_kernel",
+                {
+                    "feature_dim": int(feature_dim),
+                    "hidden": [int(h) for h in hidden],
+                    "noise_lower": float(noise_lower),
+                    "normalize_inputs": bool(normalize_inputs),
+                    "ard": bool(ard),
+                    "priors": bool(priors),
+                },
+            )
+            self._factory = deep_kernel_reward_gp
+
+    def new_like(self, outcomes: Tensor, ratings: Tensor) -> DeepKernelRewardGP:
+        """A new, unfitted model of this configuration on other data, whose network and
+        kernel on the features start from this model's (as they are): a fresh network would
+        discard what this one learned, and the deep kernel's fit is local."""
+        new = super().new_like(outcomes, ratings)
+        new.feature_extractor.load_state_dict(self.feature_extractor.state_dict())
+        new.covar_module.load_state_dict(self.covar_module.state_dict())
+        return new
 
     def forward(self, x: Tensor) -> MultivariateNormal:
         if self.training:
@@ -141,3 +178,43 @@ class DeepKernelRewardGP(RewardGP):
             optimizer.step()
         self.eval()
         return self
+
+
+@MODELS.register("deep_kernel", help="a tanh MLP under a squared exponential (kwargs: feature_dim, hidden, seed, ...)")
+def deep_kernel_reward_gp(
+    outcomes: Tensor,
+    ratings: Tensor,
+    *,
+    feature_dim: int = 2,
+    hidden: Sequence[int] = (32,),
+    seed: int = 0,
+    noise_lower: float = 1e-4,
+    normalize_inputs: bool = True,
+    ard: bool = True,
+    priors: bool = True,
+) -> DeepKernelRewardGP:
+    """The model ``"deep_kernel"``: :class:`DeepKernelRewardGP` with its default network and kernel.
+
+    Args:
+        outcomes: ``n x d`` raw outcomes.
+        ratings: ``n`` ratings.
+        feature_dim: ``p``, the network's output dimension.
+        hidden: Hidden sizes of the network.
+        seed: Seeds the network's initial weights (a private generator; the global one is
+            never drawn from).
+        noise_lower: Lower bound of the (standardised) noise variance.
+        normalize_inputs: Apply ``Normalize`` before the network.
+        ard: One lengthscale per feature.
+        priors: The log-normal prior on the noise (see :class:`RewardGP`).
+    """
+    return DeepKernelRewardGP(
+        outcomes,
+        ratings,
+        feature_dim=feature_dim,
+        hidden=hidden,
+        generator=torch.Generator().manual_seed(seed),
+        noise_lower=noise_lower,
+        normalize_inputs=normalize_inputs,
+        ard=ard,
+        priors=priors,
+    )

@@ -17,7 +17,7 @@ from botorch.models import SingleTaskGP
 from botorch.models.transforms.input import Normalize
 from botorch.models.transforms.outcome import Standardize
 from gpytorch.constraints import GreaterThan
-from gpytorch.kernels import Kernel, ScaleKernel
+from gpytorch.kernels import Kernel, MaternKernel, ScaleKernel
 from gpytorch.likelihoods import GaussianLikelihood
 from gpytorch.mlls import ExactMarginalLogLikelihood
 from gpytorch.priors import LogNormalPrior
@@ -25,6 +25,7 @@ from torch import Tensor
 
 from rewardgp._checks import as_tensor, check_finite, check_like, check_nonempty, check_same_length
 from rewardgp.models.kernels import squared_exponential
+from rewardgp.models.registry import MODELS, ModelFactory, ModelSpec, build
 
 #: Up to this many ratings GPyTorch solves by Cholesky (its default, 800, switches to
 #: conjugate gradients and Lanczos, which took minutes and 11 GB per prediction at 3,000
@@ -57,7 +58,15 @@ class Hyperparameters:
 def check_outcomes_and_ratings(outcomes: object, ratings: object) -> tuple[Tensor, Tensor]:
     """Validate a batch of outcomes ``n x d`` and ratings ``n`` (or ``n x 1``).
 
-    Returns both as tensors, ratings flattened to ``n``.
+    Args:
+        outcomes: ``n x d`` floating-point outcome features, finite.
+        ratings: ``n`` or ``n x 1`` ratings, finite, of the outcomes' dtype and device.
+
+    Returns:
+        Both as tensors, ratings flattened to ``n``.
+
+    Raises:
+        ValueError: A wrong shape, dtype or device, no rows, or a value that is not finite.
     """
     outcomes = as_tensor("outcomes", outcomes, ndim=2)
     if not outcomes.is_floating_point():
@@ -84,24 +93,18 @@ class RewardGP(SingleTaskGP):
     ``theta0, theta1, sigma_n`` are fitted by maximising the exact marginal likelihood
     with BoTorch's :func:`~botorch.fit.fit_gpytorch_mll` (:meth:`fit`).
 
+    A model built by name (:func:`~rewardgp.models.build_model`, or this class with its
+    default kernel, which is the model ``"gp"``) records how it was built in :attr:`spec`;
+    refits build through the same factory, and a saved model is rebuilt from it.
+
     Example:
         >>> model = RewardGP(outcomes, ratings).fit()
         >>> mean, std = model.predict(library.outcomes)
-
-    Args:
-        outcomes: ``n x d`` outcome features (float64 recommended).
-        ratings: ``n`` ratings, finite.
-        covar_module: Any GPyTorch kernel on ``d`` inputs; default
-            :func:`~rewardgp.models.kernels.squared_exponential`.
-        ard: With the default kernel, one lengthscale per outcome dimension.
-        priors: Weak priors, BoTorch's defaults (Hvarfner et al. 2024): ``LogNormal(-4, 1)``
-            on the standardised noise variance and the dimension-scaled log-normal prior on
-            the lengthscales. With a handful of noisy ratings the plain maximum-likelihood
-            estimate often interpolates the noise (sigma_n -> 0), and then the lambda rule
-            asks about everything; ``priors=False`` is the paper's plain ML-II.
-        noise_lower: Lower bound of the (standardised) noise variance.
-        normalize_inputs: Apply ``Normalize``; turn off for inputs already on a unit scale.
     """
+
+    #: How the model was built (a registered factory's name and plain arguments), or
+    #: ``None`` for a model given its own modules.
+    spec: ModelSpec | None
 
     def __init__(
         self,
@@ -114,6 +117,26 @@ class RewardGP(SingleTaskGP):
         noise_lower: float = 1e-6,
         normalize_inputs: bool = True,
     ) -> None:
+        """A reward GP on ``(outcomes, ratings)``, unfitted (call :meth:`fit`).
+
+        Args:
+            outcomes: ``n x d`` outcome features (float64 recommended).
+            ratings: ``n`` (or ``n x 1``) ratings, finite, of the outcomes' dtype and device.
+            covar_module: Any GPyTorch kernel on ``d`` inputs; default
+                :func:`~rewardgp.models.kernels.squared_exponential`. A model given its own
+                kernel has no :attr:`spec` (register a factory to save it by name).
+            ard: With the default kernel, one lengthscale per outcome dimension.
+            priors: Weak priors, BoTorch's defaults (Hvarfner et al. 2024): ``LogNormal(-4, 1)``
+                on the standardised noise variance and the dimension-scaled log-normal prior on
+                the lengthscales. With a handful of noisy ratings the plain maximum-likelihood
+                estimate often interpolates the noise (sigma_n -> 0), and then the lambda rule
+                asks about everything; ``priors=False`` is the paper's plain ML-II.
+            noise_lower: Lower bound of the (standardised) noise variance.
+            normalize_inputs: Apply ``Normalize``; turn off for inputs already on a unit scale.
+
+        Raises:
+            ValueError: Outcomes or ratings of the wrong shape, dtype or device, or not finite.
+        """
         outcomes, ratings = check_outcomes_and_ratings(outcomes, ratings)
         d = outcomes.shape[-1]
         self._config: dict[str, Any] = {
@@ -140,6 +163,19 @@ class RewardGP(SingleTaskGP):
         )
         self._outcomes = outcomes
         self._ratings = ratings
+        self.spec: ModelSpec | None = None
+        self._factory: ModelFactory | None = None
+        if self._config["covar_module"] is None and type(self) is RewardGP:  # the model "gp"
+            self.spec = ModelSpec(
+                "gp",
+                {
+                    "ard": bool(ard),
+                    "priors": bool(priors),
+                    "noise_lower": float(noise_lower),
+                    "normalize_inputs": bool(normalize_inputs),
+                },
+            )
+            self._factory = reward_gp
 
     @property
     def outcomes(self) -> Tensor:
@@ -182,15 +218,16 @@ class RewardGP(SingleTaskGP):
     def refit(self, outcomes: Tensor, ratings: Tensor) -> RewardGP:
         """A model of this configuration fitted to ``(outcomes, ratings)``, from two starts.
 
-        One start is warm (these hyperparameters), one fresh (the default kernel's initial
-        values; a user's kernel and a deep kernel start warm only); the fit with the higher
-        marginal likelihood wins. Warm starts alone can stay for good in a poor optimum found
-        on the first few ratings (an interpolating, noise-free fit, say).
+        One start is warm (these hyperparameters), one fresh (a model built by name starts
+        from its factory's initial values; a model given its own kernel, and a deep kernel,
+        start warm only); the fit with the higher marginal likelihood wins. Warm starts alone
+        can stay for good in a poor optimum found on the first few ratings (an interpolating,
+        noise-free fit, say).
         """
         warm = self.with_data(outcomes, ratings)
         starts = [warm]
-        if self._config.get("covar_module") is None and not hasattr(self, "feature_extractor"):
-            starts.append(self.new_like(outcomes, ratings))  # the default kernel, fresh
+        if self._factory is not None and not hasattr(self, "feature_extractor"):
+            starts.append(self.new_like(outcomes, ratings))  # the factory's kernel, fresh
         candidates = []
         for model in starts:
             try:
@@ -291,7 +328,96 @@ class RewardGP(SingleTaskGP):
         return new
 
     def new_like(self, outcomes: Tensor, ratings: Tensor) -> RewardGP:
-        """A new, unfitted model of this configuration on other data (the default kernel
-        starts from its initial values; a given kernel or network is copied as it is)."""
+        """A new, unfitted model of this configuration on other data.
+
+        A model built by name is built again by its factory (so its kernel starts from the
+        factory's initial values) and keeps its :attr:`spec`; a kernel the model was given
+        is copied as it is.
+        """
+        if self._factory is not None:
+            return build(self._factory, self.spec, outcomes, ratings)
         config = {k: copy.deepcopy(v) if isinstance(v, torch.nn.Module) else v for k, v in self._config.items()}
         return type(self)(outcomes, ratings, **config)
+
+
+@MODELS.register(
+    "gp", help="the paper's scaled squared exponential (kwargs: ard, priors, noise_lower, normalize_inputs)"
+)
+def reward_gp(
+    outcomes: Tensor,
+    ratings: Tensor,
+    *,
+    ard: bool = False,
+    priors: bool = True,
+    noise_lower: float = 1e-6,
+    normalize_inputs: bool = True,
+) -> RewardGP:
+    """The model ``"gp"``: :class:`RewardGP` with the paper's scaled squared exponential.
+
+    Args:
+        outcomes: ``n x d`` outcome features.
+        ratings: ``n`` ratings.
+        ard: One lengthscale per outcome dimension.
+        priors: BoTorch's weak priors on the noise and the lengthscales (see :class:`RewardGP`).
+        noise_lower: Lower bound of the (standardised) noise variance.
+        normalize_inputs: Normalise the outcomes to the unit cube.
+    """
+    return RewardGP(
+        outcomes, ratings, ard=ard, priors=priors, noise_lower=noise_lower, normalize_inputs=normalize_inputs
+    )
+
+
+#: The smoothness parameters GPyTorch's Matérn kernel implements.
+MATERN_NU = (0.5, 1.5, 2.5)
+
+
+@MODELS.register("matern", help="a scaled Matern kernel (kwargs: nu in 0.5/1.5/2.5, ard, priors, noise_lower, ...)")
+def matern_reward_gp(
+    outcomes: Tensor,
+    ratings: Tensor,
+    *,
+    nu: float = 2.5,
+    ard: bool = False,
+    priors: bool = True,
+    noise_lower: float = 1e-6,
+    normalize_inputs: bool = True,
+) -> RewardGP:
+    """The model ``"matern"``: :class:`RewardGP` with a scaled Matérn kernel (GPyTorch's).
+
+    The squared exponential's constraints, lengthscale prior and initial values
+    (:func:`~rewardgp.models.kernels.squared_exponential`) around a Matérn base kernel, so
+    that the two models differ in the kernel's smoothness only.
+
+    Args:
+        outcomes: ``n x d`` outcome features.
+        ratings: ``n`` ratings.
+        nu: The smoothness, one of 0.5, 1.5, 2.5 (2.5: twice differentiable).
+        ard: One lengthscale per outcome dimension.
+        priors: BoTorch's weak priors on the noise and the lengthscales (see :class:`RewardGP`).
+        noise_lower: Lower bound of the (standardised) noise variance.
+        normalize_inputs: Normalise the outcomes to the unit cube.
+
+    Raises:
+        ValueError: ``nu`` is not one of :data:`MATERN_NU`.
+    """
+    if nu not in MATERN_NU:
+        raise ValueError(f"nu must be one of {MATERN_NU}; got {nu!r}")
+    outcomes = as_tensor("outcomes", outcomes, ndim=2)
+    kernel = squared_exponential(outcomes.shape[-1], ard=ard, lengthscale_prior=priors)
+    se = kernel.base_kernel
+    base = MaternKernel(
+        nu=float(nu),
+        ard_num_dims=se.ard_num_dims,
+        lengthscale_constraint=se.raw_lengthscale_constraint,
+        lengthscale_prior=getattr(se, "lengthscale_prior", None),
+    )
+    base.lengthscale = se.lengthscale.detach().clone()
+    kernel.base_kernel = base
+    return RewardGP(
+        outcomes,
+        ratings,
+        covar_module=kernel,
+        priors=priors,
+        noise_lower=noise_lower,
+        normalize_inputs=normalize_inputs,
+    )
