@@ -75,10 +75,13 @@ class ModelSpec:
             raise ValueError(f"a reward model name must be a non-empty str; got {self.name!r}")
         if not isinstance(self.kwargs, Mapping):
             raise ValueError(f"model kwargs must be a mapping; got {type(self.kwargs).__name__}")
-        kwargs = _plain(dict(self.kwargs), f"the kwargs of reward model {self.name!r}")
-        for reserved in ("outcomes", "ratings"):
-            if reserved in kwargs:
-                raise ValueError(f"the kwargs of reward model {self.name!r} must not contain {reserved!r}")
+        kwargs = {}
+        for key, value in self.kwargs.items():
+            if type(key) is not str:
+                raise ValueError(f"reward model {self.name!r}: argument names must be str; got {key!r}")
+            if key in ("outcomes", "ratings"):
+                raise ValueError(f"reward model {self.name!r}: {key} are the data, not a keyword argument")
+            kwargs[key] = _plain(value, f"reward model {self.name!r}: {key}")
         object.__setattr__(self, "kwargs", kwargs)
 
     def build(self, outcomes: Tensor, ratings: Tensor) -> RewardGP:

@@ -139,9 +139,13 @@ def test_float32_outcomes_give_a_float32_model():
         ("gaussian", {}, r"reward model must be one of \('gp', 'matern', 'deep_kernel'"),
         ("gp", {"lengthscale": 0.3}, r"reward model 'gp' does not take \{'lengthscale': 0.3\}"),
         ("matern", {"nu": 2.0}, r"nu must be one of \(0.5, 1.5, 2.5\); got 2.0"),
-        ("gp", {"ard": torch.tensor(True)}, r"\['ard'\] must be a plain value .* got a Tensor"),
-        ("matern", {"kernel": MaternKernel()}, r"\['kernel'\] must be a plain value .* got a MaternKernel"),
-        ("gp", {"outcomes": 1}, "must not contain 'outcomes'"),
+        ("gp", {"ard": torch.tensor(True)}, r"reward model 'gp': ard must be a plain value .* got a Tensor"),
+        (
+            "matern",
+            {"kernel": MaternKernel()},
+            r"reward model 'matern': kernel must be a plain value .* got a MaternKernel",
+        ),
+        ("gp", {"outcomes": 1}, "reward model 'gp': outcomes are the data, not a keyword argument"),
         (f"{__name__}:not_a_model", {}, "must return a RewardGP; its factory returned a Linear"),
     ],
 )
