@@ -19,167 +19,49 @@ Results go to ``benchmarks/results/active_reward_SECTION.json`` and ``.txt``, fi
 from __future__ import annotations
 
 import argparse
-import json
-import math
 import statistics
-import time
-from dataclasses import asdict, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from benchmarks._common import set_threads, slim
+from benchmarks._common import (
+    RESULTS,
+    format_table,
+    machine_text,
+    make_task,
+    mean_se,
+    run_all,
+    save,
+    set_threads,
+    summarise,
+    with_acquisition,
+)
 from rewardgp.active import ActiveConfig, ActiveRewardLearner
-from rewardgp.experiment import ratings_to_close, run_learner
 from rewardgp.policy import LinearGaussianPolicy
 
-RESULTS = Path(__file__).parent / "results"
 RUNS = Path("runs/benchmarks/active_reward")
+TASK = "via_point"
 
 
-def make_task():
-    from rewardgp.tasks.via_point import ViaPointTask
-
-    return ViaPointTask()
-
-
-def make_rater(task, seed: int, noise: float | None):
-    from rewardgp.raters.expert import ProgrammedExpert
-
-    return ProgrammedExpert(task, noise_std=noise, generator=torch.Generator().manual_seed(1_000_003 + seed))
-
-
-def one_run(
-    name: str, config: ActiveConfig, seed: int, iterations: int, noise: float | None = None, label: str | None = None
-) -> dict[str, Any]:
-    """One learner run (its own process when parallel); returns its history.
-
-    ``name`` names the run directory (a resumable cache), ``label`` the table row.
-    """
-    set_threads(1)
-    task = make_task()
-    rater = None if config.acquisition == "oracle" else make_rater(task, seed, noise)
-    learner = ActiveRewardLearner(task, rater, config, seed=seed)
-    run_dir = RUNS / name / f"seed{seed}"
-    start = time.perf_counter()
-    try:
-        result = run_learner(learner, iterations=iterations, run_dir=run_dir, resume=True, tag=name, progress=False)
-    except (RuntimeError, ValueError) as err:  # a diverging variant is a result, not a crash
-        return {
-            "name": label or name,
-            "run": name,
-            "seed": seed,
-            "config": asdict(config),
-            "noise": noise,
-            "error": f"{type(err).__name__}: {err}"[:200],
-            "initial": learner.evaluate(),
-            "history": [],
-            "final": math.nan,
-            "final_mean_policy": math.nan,
-            "queries": learner.num_queries,
-            "seconds": time.perf_counter() - start,
-        }
-    p = learner.policy
-    mean_only = LinearGaussianPolicy(
-        weights=p.weights, covariance=1e-12 * torch.eye(p.parameter_dim, dtype=p.weights.dtype)
-    )
+def job(config: ActiveConfig, seed: int, iterations: int, name: str, noise: float | None = None) -> dict[str, Any]:
+    """:func:`benchmarks._common.one_run`'s arguments for a via-point run of this benchmark."""
     return {
-        "name": label or name,
-        "run": name,
+        "task": TASK,
+        "config": config,
         "seed": seed,
-        "final_mean_policy": learner.evaluate(mean_only),
-        "config": asdict(config),
+        "iterations": iterations,
+        "root": RUNS,
+        "name": name,
         "noise": noise,
-        "initial": result["initial_true_return"],
-        "history": result["history"],
-        "final": result["history"][-1]["true_return"],
-        "queries": learner.num_queries,
-        "seconds": time.perf_counter() - start,
     }
 
 
-def run_all(jobs: list[tuple], workers: int) -> list[dict[str, Any]]:
-    if workers <= 1:
-        return [one_run(*job) for job in jobs]
-    from joblib import Parallel, delayed
-
-    return Parallel(n_jobs=workers, verbose=5)(delayed(one_run)(*job) for job in jobs)
-
-
-def mean_se(values: list[float]) -> tuple[float, float]:
-    m = statistics.fmean(values)
-    se = statistics.stdev(values) / math.sqrt(len(values)) if len(values) > 1 else math.nan
-    return m, se
-
-
-def summarise(rows: list[dict[str, Any]], oracle: dict[int, dict[str, Any]]) -> list[dict[str, Any]]:
-    """Per configuration: final return (mean, se), ratings asked, ratings until 95 %, gap closed."""
-    by_name: dict[str, list[dict[str, Any]]] = {}
-    for row in rows:
-        by_name.setdefault(row["name"], []).append(row)
-    table = []
-    for name, runs in by_name.items():
-        finals = [r["final"] for r in runs]
-        queries = [r["queries"] for r in runs]
-        gaps, to95 = [], []
-        for r in runs:
-            o = oracle.get(r["seed"])
-            if o is None:
-                continue
-            target = o["final"]
-            gaps.append((r["final"] - r["initial"]) / (target - r["initial"]))
-            n95 = ratings_to_close(r["history"], initial=r["initial"], target=target)
-            to95.append(n95)
-        m, se = mean_se(finals)
-        reached = [v for v in to95 if v is not None]
-        table.append(
-            {
-                "name": name,
-                "seeds": len(runs),
-                "final_mean": m,
-                "final_se": se,
-                "queries_mean": statistics.fmean(queries),
-                "gap_closed_mean": statistics.fmean(gaps) if gaps else math.nan,
-                "gap_closed_min": min(gaps) if gaps else math.nan,
-                "ratings_to_95_median": statistics.median(reached) if reached else None,
-                "reached_95": f"{len(reached)}/{len(to95)}",
-            }
-        )
-    return table
-
-
-def format_table(table: list[dict[str, Any]], title: str) -> str:
-    head = f"{'configuration':34} {'seeds':>5} {'final true return':>20} {'ratings':>8} {'gap closed':>11} {'min gap':>8} {'ratings to 95%':>15} {'reached':>8}"
-    lines = [title, head, "-" * len(head)]
-    for t in table:
-        r95 = "-" if t["ratings_to_95_median"] is None else f"{t['ratings_to_95_median']:.0f}"
-        lines.append(
-            f"{t['name']:34} {t['seeds']:>5} {t['final_mean']:>11.4f} ± {t['final_se']:<6.4f} {t['queries_mean']:>8.1f} "
-            f"{t['gap_closed_mean']:>11.3f} {t['gap_closed_min']:>8.3f} {r95:>15} {t['reached_95']:>8}"
-        )
-    return "\n".join(lines)
-
-
-def save(section: str, text: str, payload: Any) -> None:
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / f"active_reward_{section}.txt").write_text(text + "\n")
-    (RESULTS / f"active_reward_{section}.json").write_text(json.dumps(slim(payload), indent=1, default=str))
-    print(text)
-
-
 def oracle_runs(base: ActiveConfig, seeds: list[int], iterations: int, workers: int) -> dict[int, dict[str, Any]]:
-    cfg = replace(base, acquisition="oracle")
-    rows = run_all([(_tag("oracle", cfg), cfg, s, iterations) for s in seeds], workers)
+    cfg = with_acquisition(base, "oracle")
+    rows = run_all([job(cfg, s, iterations, "oracle") for s in seeds], workers)
     return {r["seed"]: r for r in rows}
-
-
-def _tag(name: str, cfg: ActiveConfig) -> str:
-    """A run name that changes whenever the configuration does (runs are resumable caches)."""
-    import hashlib
-
-    digest = hashlib.sha1(json.dumps(asdict(cfg), sort_keys=True).encode()).hexdigest()[:8]
-    return f"{name}-{digest}"
 
 
 def plot_curves(rows: list[dict[str, Any]], oracle: dict[int, dict[str, Any]], path: Path, title: str) -> None:
@@ -213,7 +95,7 @@ def section_remedies(args, base: ActiveConfig) -> None:
     from rewardgp.tasks.via_point import optimise_policy_mean
 
     set_threads(1)
-    task = make_task()
+    task = make_task(TASK)
     plain = {"covariance": "full", "entropy_bound": None, "reuse": 1, "shrinkage": 0.0}
     variants = {
         "plain full covariance": plain,
@@ -231,8 +113,8 @@ def section_remedies(args, base: ActiveConfig) -> None:
     seeds = list(range(args.seeds))
     jobs = []
     for label, change in variants.items():
-        cfg = replace(base, acquisition="oracle", **change)
-        jobs += [(label, cfg, s, args.iterations) for s in seeds]
+        cfg = replace(with_acquisition(base, "oracle"), **change)
+        jobs += [job(cfg, s, args.iterations, label) for s in seeds]
     rows = run_all(jobs, args.workers)
     # The direct optimum of the policy mean, evaluated like the learners (same fresh contexts,
     # deterministic mean policy).
@@ -240,9 +122,8 @@ def section_remedies(args, base: ActiveConfig) -> None:
     contexts = task.sample_contexts(200, generator=torch.Generator().manual_seed(77))
     opt = optimise_policy_mean(task, contexts, W0=W0, restarts=2, generator=torch.Generator().manual_seed(0))
     optimum = LinearGaussianPolicy(weights=opt.weights, covariance=1e-12 * torch.eye(W0.shape[0], dtype=W0.dtype))
-    best = statistics.fmean(
-        ActiveRewardLearner(task, None, replace(base, acquisition="oracle"), seed=s).evaluate(optimum) for s in seeds
-    )
+    oracle = with_acquisition(base, "oracle")
+    best = statistics.fmean(ActiveRewardLearner(task, None, oracle, seed=s).evaluate(optimum) for s in seeds)
     initial = statistics.fmean(r["initial"] for r in rows)
     lines = [
         f"REPS on the true reward, {args.iterations} iterations x {base.rollouts_per_iteration} rollouts, {len(seeds)} seeds",
@@ -271,7 +152,7 @@ def section_remedies(args, base: ActiveConfig) -> None:
             "mean_policy": mm,
             "runs": runs,
         }
-    save("remedies", "\n".join(lines), payload)
+    save("active_reward_remedies", "\n".join(lines), payload)
 
 
 def section_table(
@@ -283,8 +164,7 @@ def section_table(
     for label, change in variants.items():
         cfg = replace(base, **change)
         n = None if noise is None else noise[label]
-        run = _tag(label, cfg) + ("" if n is None else f"-n{n}")
-        jobs += [(run, cfg, s, args.iterations, n, label) for s in seeds]
+        jobs += [job(cfg, s, args.iterations, label, n) for s in seeds]
     rows = run_all(jobs, args.workers)
     table = summarise(rows, oracle)
     o_final = mean_se([o["final"] for o in oracle.values()])
@@ -293,7 +173,11 @@ def section_table(
         f"{section}: {args.iterations} iterations x {base.rollouts_per_iteration} rollouts, seeds {seeds[0]}-{seeds[-1]}; "
         f"initial true return {init:.4f}, oracle {o_final[0]:.4f} ± {o_final[1]:.4f}"
     )
-    save(section, format_table(table, title), {"table": table, "runs": rows, "oracle": list(oracle.values())})
+    save(
+        f"active_reward_{section}",
+        format_table(table, title),
+        {"table": table, "runs": rows, "oracle": list(oracle.values())},
+    )
     plot_curves(rows, oracle, RESULTS / f"active_reward_{section}.png", section)
 
 
@@ -307,6 +191,8 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=150)
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
+    set_threads(1)
+    print(machine_text())
     base = ActiveConfig()
     sections = (
         ["remedies", "candidates", "acquisitions", "lambda", "noise"] if args.section == "all" else [args.section]
@@ -323,7 +209,9 @@ def main() -> None:
                 variants[f"current, top-5, l={lam}"] = {"candidates": "current", "top_k": 5, "threshold": lam}
             section_table(args, base, "candidates", {k.replace(" ", "_"): v for k, v in variants.items()})
         elif section == "acquisitions":
-            variants = {name: {"acquisition": name} for name in ("pi", "ei", "ucb", "hedge", "epd", "random", "all")}
+            variants = {name: {"acquisition": name} for name in ("pi", "ei", "ucb", "hedge", "epd")}
+            # Modes of the loop, not acquisition functions; their rows keep these labels.
+            variants |= {mode: {"mode": mode} for mode in ("random", "all")}
             section_table(args, base, "acquisitions", variants)
         elif section == "lambda":
             variants = {f"lambda={lam}": {"threshold": lam} for lam in (0.0, 0.5, 1.0, 1.5, 2.0, 3.0)}
@@ -331,7 +219,7 @@ def main() -> None:
         elif section == "noise":
             from rewardgp.raters.expert import ProgrammedExpert
 
-            default = ProgrammedExpert(make_task()).noise_std
+            default = ProgrammedExpert(make_task(TASK)).noise_std
             levels = [0.0, 0.5 * default, default, 2 * default, 4 * default]
             variants = {f"noise={lv:.4g}": {} for lv in levels}
             section_table(args, base, "noise", variants, noise={f"noise={lv:.4g}": lv for lv in levels})

@@ -23,22 +23,31 @@ under ``runs/benchmarks/robot_tasks`` (resumable, keyed by their configuration);
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import statistics
 import time
-from dataclasses import asdict, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from benchmarks._common import median_time, set_threads, slim
-from benchmarks.active_reward import format_table, mean_se, summarise
-from rewardgp.active import ActiveConfig, ActiveRewardLearner
-from rewardgp.experiment import ratings_to_close, run_learner
+from benchmarks._common import (
+    RESULTS,
+    format_table,
+    machine_text,
+    make_task,
+    mean_se,
+    median_time,
+    run_all,
+    save,
+    set_threads,
+    summarise,
+    with_acquisition,
+)
+from rewardgp.active import ActiveConfig
+from rewardgp.experiments.active import ratings_to_close
 
-RESULTS = Path(__file__).parent / "results"
 RUNS = Path("runs/benchmarks/robot_tasks")
 SOURCE_OBJECT = "box_medium"
 TARGET_OBJECTS = ("box_small", "box_large", "cylinder_medium", "sphere_medium")
@@ -46,38 +55,7 @@ ITERATIONS = {"grasp": 25, "pendulum": 60}
 ACQUISITIONS = ("pi", "ei", "ucb", "epd", "random", "hedge", "all")
 
 
-def make_task(task: str):
-    """``"grasp:OBJECT"`` or ``"pendulum"``."""
-    if task.startswith("grasp"):
-        from rewardgp.tasks.grasp import GraspTask
-
-        return GraspTask(task.split(":", 1)[1] if ":" in task else SOURCE_OBJECT)
-    if task == "pendulum":
-        from rewardgp.tasks.pendulum import PendulumTask
-
-        return PendulumTask()
-    raise ValueError(f"unknown task {task!r}")
-
-
-def make_rater(task, seed: int, noise: float):
-    """The programmed expert as in the via-point benchmark: true reward (0-10 here) plus noise.
-
-    Not clipped onto ``[0, 10]``: clipped, two failed grasps are both rated exactly 0, and a GP
-    fitted to two equal ratings is flat and certain, so the lambda rule never asks again and
-    the run is lost (2 of 5 seeds for every acquisition function in a first version of this
-    benchmark).
-    """
-    from rewardgp.raters.expert import ProgrammedExpert
-
-    return ProgrammedExpert(task, noise_std=noise, generator=torch.Generator().manual_seed(1_000_003 + seed))
-
-
-def _tag(name: str, cfg: ActiveConfig, extra: str = "") -> str:
-    digest = hashlib.sha1((json.dumps(asdict(cfg), sort_keys=True) + extra).encode()).hexdigest()[:8]
-    return f"{name}-{digest}"
-
-
-def one_run(
+def job(
     task_name: str,
     name: str,
     config: ActiveConfig,
@@ -86,58 +64,23 @@ def one_run(
     noise: float,
     reward_model: str | None = None,
 ) -> dict[str, Any]:
-    """One learner run (its own process when parallel), cached; its final reward model is saved."""
-    from rewardgp.models.io import load_reward_model, save_reward_model
+    """:func:`benchmarks._common.one_run`'s arguments for a run of this benchmark.
 
-    set_threads(1)
-    task = make_task(task_name)
-    rater = None if config.acquisition == "oracle" else make_rater(task, seed, noise)
-    model = load_reward_model(reward_model) if reward_model is not None else None
-    learner = ActiveRewardLearner(task, rater, config, seed=seed, reward_model=model)
-    run_dir = RUNS / task_name.replace(":", "_") / _tag(name, config, reward_model or "") / f"seed{seed}"
-    start = time.perf_counter()
-    result = run_learner(learner, iterations=iterations, run_dir=run_dir, resume=True, tag=name, progress=False)
-    model_path = None
-    if learner.model is not None:
-        model_path = str(save_reward_model(learner.model, run_dir / "reward_model.pt"))
+    The programmed expert rates with the true reward (0-10 here) plus noise, not clipped onto
+    ``[0, 10]``: clipped, two failed grasps are both rated exactly 0, and a GP fitted to two
+    equal ratings is flat and certain, so the lambda rule never asks again and the run is lost
+    (2 of 5 seeds for every acquisition function in a first version of this benchmark).
+    """
     return {
         "task": task_name,
         "name": name,
+        "config": config,
         "seed": seed,
-        "config": asdict(config),
+        "iterations": iterations,
+        "root": RUNS,
+        "noise": noise,
         "reward_model": reward_model,
-        "initial": result["initial_true_return"],
-        "history": result["history"],
-        "final": result["history"][-1]["true_return"],
-        "queries": learner.num_queries,
-        "model_path": model_path,
-        "seconds": time.perf_counter() - start,
     }
-
-
-def run_all(jobs: list[tuple], workers: int, attempts: int = 3) -> list[dict[str, Any]]:
-    """Run the jobs, in ``workers`` processes; a killed worker costs only its unfinished
-    iterations (runs resume from their checkpoints), so the batch is tried again."""
-    if workers <= 1:
-        return [one_run(*job) for job in jobs]
-    from joblib import Parallel, delayed
-    from joblib.externals.loky.process_executor import TerminatedWorkerError
-
-    for attempt in range(attempts):
-        try:
-            return Parallel(n_jobs=workers, verbose=5)(delayed(one_run)(*job) for job in jobs)
-        except TerminatedWorkerError as err:
-            if attempt == attempts - 1:
-                raise
-            print(f"a worker was terminated ({err.__class__.__name__}); resuming the batch")
-    raise AssertionError("unreachable")
-
-
-def save(section: str, text: str, payload: Any) -> None:
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / f"robot_tasks_{section}.txt").write_text(text + "\n")
-    (RESULTS / f"robot_tasks_{section}.json").write_text(json.dumps(slim(payload), indent=1, default=str))
-    print(text)
 
 
 def expert_noise(task_name: str) -> tuple[float, float, float]:
@@ -251,7 +194,7 @@ def section_timing(args) -> None:
     lines.append(
         f"pendulum: gravity torque m g l = {task.mass * 9.81 * task.length:.2f} N m, motor limit {task.max_torque} N m"
     )
-    save("timing", "\n".join(lines), payload)
+    save("robot_tasks_timing", "\n".join(lines), payload)
 
 
 # --------------------------------------------------------------------------- acquisitions
@@ -261,10 +204,10 @@ def acquisition_rows(args, task_name: str, noise: float) -> tuple[list[dict], di
     base = ActiveConfig()
     seeds = list(range(args.seed_offset, args.seed_offset + args.seeds))
     iterations = ITERATIONS[task_name.split(":")[0]]
-    oracle_cfg = replace(base, acquisition="oracle")
-    jobs = [(task_name, "oracle", oracle_cfg, s, iterations, noise) for s in seeds]
+    oracle_cfg = with_acquisition(base, "oracle")
+    jobs = [job(task_name, "oracle", oracle_cfg, s, iterations, noise) for s in seeds]
     names = ACQUISITIONS if args.all_acquisitions else ACQUISITIONS[:5]
-    jobs += [(task_name, a, replace(base, acquisition=a), s, iterations, noise) for a in names for s in seeds]
+    jobs += [job(task_name, a, with_acquisition(base, a), s, iterations, noise) for a in names for s in seeds]
     rows = run_all(jobs, args.workers)
     oracle = {r["seed"]: r for r in rows if r["name"] == "oracle"}
     return [r for r in rows if r["name"] != "oracle"], oracle
@@ -287,7 +230,7 @@ def section_acquisitions(args) -> None:
         )
         text.append(format_table(table, title))
         payload[task_name] = {"table": table, "runs": rows, "oracle": list(oracle.values())}
-    save("acquisitions", "\n\n".join(text), payload)
+    save("robot_tasks_acquisitions", "\n\n".join(text), payload)
     plot(payload, None)
 
 
@@ -313,7 +256,7 @@ def section_transfer(args) -> None:
     base = ActiveConfig()
     source_task = f"grasp:{SOURCE_OBJECT}"
     sources = run_all(
-        [(source_task, "ucb", base, s, ITERATIONS["grasp"], noise[source_task]) for s in seeds], args.workers
+        [job(source_task, "ucb", base, s, ITERATIONS["grasp"], noise[source_task]) for s in seeds], args.workers
     )
     source_path = {r["seed"]: r["model_path"] for r in sources}
     deep_path = {s: deep_kernel_source(source_path[s], s) for s in seeds}
@@ -324,11 +267,11 @@ def section_transfer(args) -> None:
         t, n = f"grasp:{obj}", noise[f"grasp:{obj}"]
         for s in seeds:
             jobs += [
-                (t, "oracle", replace(base, acquisition="oracle"), s, iterations, n),
-                (t, "scratch", base, s, iterations, n),
-                (t, "transfer0", zero, s, iterations, n, source_path[s]),
-                (t, "transfer", base, s, iterations, n, source_path[s]),
-                (t, "deep0", zero, s, iterations, n, deep_path[s]),
+                job(t, "oracle", with_acquisition(base, "oracle"), s, iterations, n),
+                job(t, "scratch", base, s, iterations, n),
+                job(t, "transfer0", zero, s, iterations, n, source_path[s]),
+                job(t, "transfer", base, s, iterations, n, source_path[s]),
+                job(t, "deep0", zero, s, iterations, n, deep_path[s]),
             ]
     rows = run_all(jobs, args.workers)
     labels = {
@@ -376,7 +319,7 @@ def section_transfer(args) -> None:
     lines.append(
         "ratings of a transferred learner count only the new ones; the source's are in the source column above"
     )
-    save("transfer", "\n".join(lines), payload)
+    save("robot_tasks_transfer", "\n".join(lines), payload)
     acquisitions = RESULTS / "robot_tasks_acquisitions.json"
     plot(json.loads(acquisitions.read_text()) if acquisitions.exists() else None, payload)
 
@@ -405,10 +348,12 @@ def plot(acquisitions: dict | None, transfer: dict | None) -> None:
         data = acquisitions[task_name]
         names = sorted({r["name"] for r in data["runs"]})
         for name in names:
-            runs = [r for r in data["runs"] if r["name"] == name]
+            runs = [r for r in data["runs"] if r["name"] == name and r["history"]]
+            if not runs:
+                continue
             curve = torch.tensor([[h["true_return"] for h in r["history"]] for r in runs]).mean(0)
             ax.plot(range(1, len(curve) + 1), curve, label=name)
-        o = torch.tensor([[h["true_return"] for h in r["history"]] for r in data["oracle"]]).mean(0)
+        o = torch.tensor([[h["true_return"] for h in r["history"]] for r in data["oracle"] if r["history"]]).mean(0)
         ax.plot(range(1, len(o) + 1), o, "k--", label="oracle")
         ax.set(xlabel="iteration", ylabel="true return (0-10, mean over seeds)", title=task_name)
         ax.legend(fontsize=7)
@@ -443,6 +388,8 @@ def main() -> None:
     parser.add_argument("--transfer-iterations", type=int, default=20)
     parser.add_argument("--all-acquisitions", action="store_true", help="also GP-Hedge and 'all' in the table")
     args = parser.parse_args()
+    set_threads(1)
+    print(machine_text())
     sections = ["timing", "acquisitions", "transfer"] if args.section == "all" else [args.section]
     for section in sections:
         if section == "timing":
