@@ -35,18 +35,16 @@ import json
 import math
 import time
 from pathlib import Path
+from typing import Any
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import torch
 
-from benchmarks._common import set_threads
-from rewardgp.irl.ioc import StageReward, discretized_maxent
+from benchmarks._common import results_machine, set_threads
+from rewardgp.experiments.ioc import IOCExperiment, run_protocol
+from rewardgp.irl.ioc import StageReward
+from rewardgp.irl.maxent import discretized_maxent
 from rewardgp.irl.trajopt import demonstrations, reward_loss
 from rewardgp.tasks.plane import Plane
-from trainers.ioc import IOCConfig, run_experiment
 
 RESULTS = Path(__file__).parent / "results"
 JSON = RESULTS / "ioc.json"
@@ -69,8 +67,8 @@ def record(rows: list[dict], row: dict) -> None:
     save(rows)
 
 
-def ioc_row(section: str, cfg: IOCConfig) -> dict:
-    out = run_experiment(cfg)
+def ioc_row(section: str, cfg: IOCExperiment) -> dict:
+    out = run_protocol(cfg)
     s = out.summary
     row = {
         "key": f"{section}/{cfg.task}/{cfg.reward}/{cfg.optimal}/d{cfg.demos}/n{cfg.noise}/l{cfg.links}/{cfg.style}/s{cfg.seed}",
@@ -132,7 +130,8 @@ def line(row: dict) -> str:
 def run_section(section: str, seeds: int, rows: list[dict]) -> None:
     done = {r["key"] for r in rows}
 
-    def go(cfg: IOCConfig) -> None:
+    def go(**fields: Any) -> None:
+        cfg = IOCExperiment(progress=False, **fields)
         key_probe = f"{section}/{cfg.task}/{cfg.reward}/{cfg.optimal}/d{cfg.demos}/n{cfg.noise}/l{cfg.links}/{cfg.style}/s{cfg.seed}"
         if key_probe in done:
             return
@@ -145,7 +144,7 @@ def run_section(section: str, seeds: int, rows: list[dict]) -> None:
             for optimal in ("local", "global"):
                 for n in COUNTS:
                     for reward in ("linear", "gp"):
-                        go(IOCConfig(task="plane", reward=reward, demos=n, optimal=optimal, seed=seed))
+                        go(task="plane", reward=reward, demos=n, optimal=optimal, seed=seed)
                     key = f"plane/plane/maxent/{optimal}/d{n}/s{seed}"
                     if key not in done:
                         row = maxent_row(optimal, n, seed)
@@ -155,15 +154,15 @@ def run_section(section: str, seeds: int, rows: list[dict]) -> None:
         for seed in range(seeds):
             for noise in NOISE:
                 for reward in ("linear", "gp"):
-                    go(IOCConfig(task="plane", reward=reward, demos=16, noise=noise, seed=seed))
+                    go(task="plane", reward=reward, demos=16, noise=noise, seed=seed)
     elif section == "arm":
         for links in LINKS:
             for reward in ("linear", "gp"):
-                go(IOCConfig(task="arm", reward=reward, links=links, demos=16, seed=0))
+                go(task="arm", reward=reward, links=links, demos=16, seed=0)
     elif section == "driving":
         for style in ("aggressive", "evasive", "tailgating"):
             for reward in ("linear", "gp"):
-                go(IOCConfig(task="driving", reward=reward, style=style, demos=16, optimal="global", seed=0))
+                go(task="driving", reward=reward, style=style, demos=16, optimal="global", seed=0)
 
 
 def summarise(rows: list[dict]) -> None:
@@ -227,6 +226,11 @@ def summarise(rows: list[dict]) -> None:
 
 
 def figure(rows: list[dict]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
     fig, axes = plt.subplots(1, 3, figsize=(14, 4), constrained_layout=True)
     plane = [r for r in rows if r["section"] == "plane"]
     styles = {"linear": "C0", "gp": "C1", "maxent": "C2"}
@@ -291,6 +295,8 @@ def main() -> None:
     parser.add_argument("--report-only", action="store_true")
     args = parser.parse_args()
     set_threads(args.threads)
+    machine = results_machine(RESULTS / "ioc.txt", redrawn=args.report_only)
+    print(machine, flush=True)
     rows = load()
     started = time.perf_counter()
     if not args.report_only:
@@ -299,7 +305,7 @@ def main() -> None:
     with contextlib.redirect_stdout(io.StringIO()) as tables:
         summarise(rows)
     print(tables.getvalue(), end="")
-    (RESULTS / "ioc.txt").write_text(tables.getvalue().lstrip("\n"))
+    (RESULTS / "ioc.txt").write_text(f"{machine}\n" + tables.getvalue().lstrip("\n"))
     figure(rows)
     if not args.report_only:
         print(f"\n(threads={args.threads}; {time.perf_counter() - started:.0f} s)")

@@ -1,7 +1,7 @@
 """EVD against the number of demonstrations, MaxEnt IRL vs GPIRL, in training and in transfer
 (Levine et al. 2011, Fig. 3 and 5; the protocol of the toolkit's ``NIPS11_Tests/``).
 
-Each point runs the IRL trainer's protocol (``rewardgp.irl_experiment.run_irl``, which the trainer runs too): a random world per
+Each point runs the IRL protocol (``rewardgp.experiments.irl.run_protocol``, which the trainer runs too): a random world per
 seed, demonstrations from the soft-optimal policy of its true reward (8 steps on objectworld,
 32 on highway), the learner, the EVD of the greedy policy for the learned reward in the
 training world and, averaged, in 4 new random worlds read off their features. What the paper
@@ -21,8 +21,8 @@ import json
 import statistics
 from pathlib import Path
 
-from benchmarks._common import set_threads
-from rewardgp.irl_experiment import IRLProtocol, run_irl
+from benchmarks._common import results_machine, set_threads
+from rewardgp.experiments.irl import IRLExperiment, run_protocol
 
 RESULTS = Path(__file__).parent / "results"
 
@@ -35,8 +35,8 @@ def run_points(env: str, size: int, counts: list[int], seeds: dict[int, int], pa
             for method in ("maxent", "gpirl"):
                 if (method, demos, seed) in done:
                     continue
-                cfg = IRLProtocol(method=method, env=env, size=size, demos=demos, seed=seed)
-                summary = run_irl(cfg).summary
+                cfg = IRLExperiment(method=method, env=env, size=size, demos=demos, seed=seed, progress=False)
+                summary = run_protocol(cfg).summary
                 point = {k: summary[k] for k in ("method", "demos", "seed", "evd_train", "evd_transfer", "fit_seconds")}
                 points.append(point)
                 path.write_text(json.dumps(points, indent=1) + "\n")
@@ -129,6 +129,8 @@ def main() -> None:
     json_path = stem.with_suffix(".json")
     if args.fresh and json_path.exists():
         json_path.unlink()
+    machine = results_machine(stem.with_suffix(".txt"), redrawn=args.report_only)
+    print(machine)
     print(f"EVD vs demonstrations on {args.env} (size {args.size}), seeds per count {seeds}")
     if args.report_only:
         points = json.loads(json_path.read_text())
@@ -136,7 +138,11 @@ def main() -> None:
         points = run_points(args.env, args.size, counts, seeds, json_path)
     lines = table(points, counts)
     text = "\n".join(
-        [f"EVD (mean +- standard error over seeds) on {args.env}, size {args.size}; fit seconds are medians", *lines]
+        [
+            machine,
+            f"EVD (mean +- standard error over seeds) on {args.env}, size {args.size}; fit seconds are medians",
+            *lines,
+        ]
     )
     print(text)
     stem.with_suffix(".txt").write_text(text + "\n")
