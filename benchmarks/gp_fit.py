@@ -25,7 +25,7 @@ from gpytorch.likelihoods import GaussianLikelihood
 from gpytorch.mlls import ExactMarginalLogLikelihood
 from gpytorch.priors import LogNormalPrior
 
-from benchmarks._common import median_time, set_threads
+from benchmarks._common import machine_text, median_time, set_threads
 from rewardgp.models import RewardGP, squared_exponential
 
 
@@ -70,7 +70,10 @@ def main() -> None:
     parser.add_argument("--sizes", type=int, nargs="+", default=[15, 100, 1000])
     args = parser.parse_args()
     set_threads(args.threads)
-    lines = [f"fit time, median of {args.repeats} (threads={args.threads}), d = 4, float64; ratio = RewardGP / peer"]
+    lines = [
+        machine_text(),
+        f"fit time, median of {args.repeats} (threads={args.threads}), d = 4, float64; ratio = RewardGP / peer",
+    ]
     lines.append(
         f"{'n':>6} {'RewardGP s':>11} {'STGP same-kernel s':>19} {'ratio':>6} {'STGP default s':>15} {'ratio':>6}"
     )

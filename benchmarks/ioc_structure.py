@@ -32,7 +32,7 @@ from pathlib import Path
 
 import torch
 
-from benchmarks._common import median_time, set_threads
+from benchmarks._common import machine_text, median_time, set_threads
 from rewardgp.irl.ioc import Likelihood, LinearReward, Trajectories, dense_action_hessian
 from rewardgp.irl.trajopt import demonstrations
 from rewardgp.tasks.arm_ioc import ArmIOC
@@ -101,6 +101,7 @@ def main() -> None:
     args = parser.parse_args()
     set_threads(args.threads)
     lines = [
+        machine_text(),
         f"8-link arm, one example, linear reward (25 features), float64, threads={args.threads}",
         f"value + weight gradient; precompute, structured and dense algebra: median of {args.repeats} runs",
     ]

@@ -39,7 +39,7 @@ from pathlib import Path
 
 import torch
 
-from benchmarks._common import median_time, set_threads
+from benchmarks._common import machine_text, median_time, set_threads
 
 HORIZON = 50
 ACTIONS = 5
@@ -208,6 +208,7 @@ def main() -> None:
         print(line, flush=True)
         lines.append(line)
 
+    say(machine_text())
     say(
         f"soft value iteration + visitation, finite horizon {HORIZON}, discount 1, {ACTIONS} actions, "
         f"branch factor <= {BRANCH}, float64, 1 thread; medians of {args.our_repeats} (ours) and {args.repeats} "

@@ -22,7 +22,7 @@ import time
 
 import torch
 
-from benchmarks._common import median_time, set_threads
+from benchmarks._common import machine_text, median_time, set_threads
 from rewardgp.raters.expert import DEFAULT_NOISE_FRACTION, ProgrammedExpert, initial_reward_spread
 from rewardgp.tasks.via_point import ViaPointTask, optimise_policy_mean
 
@@ -78,6 +78,7 @@ def main() -> None:
     parser.add_argument("--figure", default="benchmarks/results/via_point_task.png")
     args = parser.parse_args()
     set_threads(args.threads)
+    print(machine_text())
     task = ViaPointTask()
     print(
         f"ViaPointTask: p = {task.parameter_dim} parameters, d = {task.outcome_dim} outcomes, costs {task.cost_weights}"
