@@ -16,8 +16,9 @@ configuration refuses is one line on stderr naming the key, the value and what i
 with exit status 2. A run that stops early (a rater out of input, Ctrl-C) exits with status 3
 (130 for Ctrl-C) and prints the command that resumes it.
 
-Hydra's working directory is not changed and its own files go to ``RUN_DIR/.hydra``, so
-everything of one run lives in its ``run_dir``. ``REWARDGP_SMOKE=1`` applies the trainer's
+Hydra's working directory is not changed. Everything of one run lives in its ``run_dir``
+(Hydra's own files of a single run in ``RUN_DIR/.hydra``); a sweep's Hydra files (``multirun.yaml``,
+each job's ``.hydra``, submitit's logs) go to ``runs/sweeps/TRAINER/DATE_TIME``. ``REWARDGP_SMOKE=1`` applies the trainer's
 smoke overrides (small iteration counts; the README's commands run so in the test suite).
 """
 
@@ -32,13 +33,14 @@ import shlex
 import sys
 import typing
 from collections.abc import Callable, Mapping
+from pathlib import Path
 from typing import Any
 
 #: Hydra settings every trainer uses, unless given on the command line.
 HYDRA_DEFAULTS = (
     "hydra.run.dir=${run_dir}",
-    "hydra.sweep.dir=${run_dir}",
-    "hydra.sweep.subdir=.",
+    "hydra.sweep.dir=runs/sweeps/${hydra.job.name}/${now:%Y-%m-%d_%H-%M-%S}",
+    "hydra.sweep.subdir=${hydra.job.num}",
     "hydra.job.chdir=False",
     "hydra/job_logging=disabled",
     "hydra/hydra_logging=disabled",
@@ -168,9 +170,7 @@ def check_overrides(
             raise ConfigError(f"~{key}: keys cannot be deleted; set {key}=VALUE instead")
         if "." in key and not inside_dict:
             raise ConfigError(f"unknown key {key!r}: {top} is a {_type_name(types[top])}, not a dictionary")
-        given = list(override.sweep_string_iterator()) if override.is_sweep_override() else None
-        if given is None:
-            given = [override.get_value_element_as_str()]
+        given = list(override.sweep_iterator()) if override.is_sweep_override() else [override.value()]
         values.append([(key, v) for v in given])
     combos = itertools.product(*values) if values else iter([()])
     for count, combo in enumerate(combos):
@@ -182,26 +182,29 @@ def check_overrides(
             node[key] = value
         for key, value in combo:
             try:
-                OmegaConf.update(node, key, OmegaConf.create({"v": _yaml(value)})["v"], force_add=True)
+                OmegaConf.update(node, key, value, force_add=True)
             except OmegaConfBaseException as err:
                 expected = _type_name(types[key.split(".", 1)[0]])
-                raise ConfigError(f"{key}={value}: expected {expected} ({_first_line(err)})") from None
+                raise ConfigError(f"{key}={_show(value)}: expected {expected} ({_first_line(err)})") from None
         try:
-            OmegaConf.to_object(node)
+            config = OmegaConf.to_object(node)
         except OmegaConfBaseException as err:
             raise ConfigError(_first_line(err)) from None
         except (ValueError, TypeError) as err:
-            given = ", ".join(f"{k}={v}" for k, v in combo)
+            given = ", ".join(f"{k}={_show(v)}" for k, v in combo)
             raise ConfigError(f"{err}" + (f" (with {given})" if given and len(combo) > 1 else "")) from None
+        # Hydra creates run_dir before the run starts: a resume of a directory that is not there is refused here.
+        if getattr(config, "resume", False) and not Path(config.run_dir).is_dir():
+            raise ConfigError(f"resume=true: the run directory {config.run_dir} does not exist (a typo in run_dir?)")
 
 
-def _yaml(value: str) -> Any:
-    import yaml
-
-    try:
-        return yaml.safe_load(value) if value != "" else ""
-    except yaml.YAMLError:
-        return value
+def _show(value: Any) -> str:
+    """A value as it was typed (lists without spaces, booleans lower case)."""
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, list | tuple):
+        return "[" + ",".join(_show(v) for v in value) + "]"
+    return str(value)
 
 
 def _first_line(err: BaseException) -> str:

@@ -1,0 +1,127 @@
+"""The active-reward protocol's run directory: resume with any model, bound configuration, one process."""
+
+import json
+from dataclasses import replace
+
+import pytest
+import torch
+from _toy import NoisyRater, ToyTask
+
+from rewardgp.experiments.active import ActiveExperiment, run
+from rewardgp.experiments.rundir import RunDirectory, RunDirectoryError
+from rewardgp.models import RewardGP
+
+BASE = ActiveExperiment(
+    task="_toy:ToyTask",
+    rollouts_per_iteration=12,
+    eval_rollouts=20,
+    threshold=0.5,
+    max_queries_per_iteration=2,
+    iterations=4,
+    plot_every=0,
+    progress=False,
+    oracle=False,
+    seed=7,
+)
+
+
+class Stop(Exception):
+    pass
+
+
+def _stop_at(n):
+    def stop(learner, stats):
+        if learner.iteration == n:
+            raise Stop
+
+    return stop
+
+
+@pytest.mark.parametrize(
+    "model",
+    [
+        {"model": "matern", "model_options": {"nu": 1.5}},
+        {"model": "deep_kernel", "model_options": {"feature_dim": 2, "hidden": [8], "seed": 0}},
+    ],
+)
+def test_a_killed_run_with_its_own_model_resumes_to_the_uninterrupted_result(tmp_path, model):
+    task = ToyTask()
+    straight = replace(BASE, **model, run_dir=str(tmp_path / "straight"))
+    first = run(straight, task=task, rater=NoisyRater(task))
+    stopped = replace(straight, run_dir=str(tmp_path / "stopped"))
+    with pytest.raises(Stop):
+        run(stopped, task=task, rater=NoisyRater(task), on_iteration=_stop_at(2))
+    again = run(replace(stopped, resume=True), task=ToyTask(), rater=NoisyRater(task))
+    assert again.summary == replace(first.summary, experiment=again.summary.experiment)
+    assert again.history == first.history
+    assert again.learner.model.spec.name == model["model"]
+    # The model came back through the same factory: the same posterior at the end.
+    x = torch.randn(5, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(again.learner.model.predict(x)[0], first.learner.model.predict(x)[0])
+
+
+def test_a_model_factory_given_to_run_survives_a_resume(tmp_path):
+    from gpytorch.kernels import MaternKernel, ScaleKernel
+
+    def factory(outcomes, ratings):
+        return RewardGP(outcomes, ratings, covar_module=ScaleKernel(MaternKernel(nu=0.5)))
+
+    task = ToyTask()
+    straight = run(replace(BASE, run_dir=str(tmp_path / "a")), task=task, rater=NoisyRater(task), model_factory=factory)
+    with pytest.raises(Stop):
+        run(replace(BASE, run_dir=str(tmp_path / "b")), task=task, rater=NoisyRater(task), model_factory=factory,
+            on_iteration=_stop_at(3))  # fmt: skip
+    resumed = run(replace(BASE, run_dir=str(tmp_path / "b"), resume=True), task=task, rater=NoisyRater(task),
+                  model_factory=factory)  # fmt: skip
+    assert resumed.history == straight.history
+    assert isinstance(resumed.learner.model.covar_module.base_kernel, MaternKernel)
+
+
+@pytest.mark.parametrize(
+    ("change", "key"),
+    [
+        ({"rater_scale": [0.0, 100.0]}, "rater_scale"),
+        ({"rater": "terminal"}, "rater"),
+        ({"rater_noise": 0.5}, "rater_noise"),
+        ({"rater_rounding": True, "rater_scale": [0.0, 10.0]}, "rater_rounding"),
+        ({"task": "via_point"}, "task"),
+        ({"object": "sphere_small"}, "object"),
+        ({"threshold": 1.0}, "threshold"),
+        ({"seed": 8}, "seed"),
+        ({"model": "matern"}, "model"),
+    ],
+)
+def test_a_resume_that_changes_a_bound_key_is_refused_naming_it(tmp_path, change, key):
+    task = ToyTask()
+    config = replace(BASE, iterations=1, run_dir=str(tmp_path))
+    run(config, task=task, rater=NoisyRater(task))
+    before = (tmp_path / "summary.json").read_text()
+    with pytest.raises(RunDirectoryError, match=rf"was started with {key}=.*this run has {key}="):
+        run(replace(config, resume=True, iterations=2, **change), task=task, rater=NoisyRater(task))
+    assert (tmp_path / "summary.json").read_text() == before
+    assert json.loads((tmp_path / "summary.json").read_text())["iterations"] == 1
+
+
+def test_iterations_may_grow_but_not_shrink_below_what_was_done(tmp_path):
+    task = ToyTask()
+    config = replace(BASE, iterations=3, run_dir=str(tmp_path))
+    run(config, task=task, rater=NoisyRater(task))
+    with pytest.raises(RunDirectoryError, match="iterations=2 is below the 3 this run has done"):
+        run(replace(config, resume=True, iterations=2), task=task, rater=NoisyRater(task))
+    assert json.loads((tmp_path / "summary.json").read_text())["iterations"] == 3
+    grown = run(replace(config, resume=True, iterations=4), task=task, rater=NoisyRater(task))
+    assert grown.summary.iterations == 4
+
+
+def test_resume_of_a_missing_run_directory_is_refused(tmp_path):
+    with pytest.raises(RunDirectoryError, match="does not exist"):
+        run(replace(BASE, resume=True, run_dir=str(tmp_path / "typo")), task=ToyTask(), rater=None)
+    assert not (tmp_path / "typo").exists()
+
+
+def test_a_second_process_on_a_live_run_directory_is_refused(tmp_path):
+    with RunDirectory(tmp_path), pytest.raises(RunDirectoryError, match="is in use by process"):
+        run(replace(BASE, run_dir=str(tmp_path)), task=ToyTask(), rater=NoisyRater(ToyTask()))
+    assert not (tmp_path / "checkpoint.pt").exists()
+    with RunDirectory(tmp_path):  # released: the next one gets it
+        pass

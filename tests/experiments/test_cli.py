@@ -1,0 +1,105 @@
+"""The command line a researcher types: sweeps as the README writes them, one-line errors, stops that say how to resume."""
+
+import json
+import os
+import re
+import subprocess
+import sys
+import time
+from dataclasses import fields
+from pathlib import Path
+
+import pytest
+
+from rewardgp.experiments.active import ActiveExperiment
+
+ROOT = Path(__file__).parents[2]
+TINY = ["iterations=2", "rollouts_per_iteration=8", "eval_rollouts=8", "plot_every=0", "progress=false"]
+
+
+def trainer(*args, cwd=ROOT, stdin=subprocess.DEVNULL, timeout=300):
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    start = time.perf_counter()
+    done = subprocess.run(
+        [sys.executable, "-m", "trainers.active_reward", *args],
+        cwd=cwd,
+        stdin=stdin,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env,
+    )
+    return done, time.perf_counter() - start
+
+
+@pytest.mark.parametrize(
+    ("args", "pattern"),
+    [
+        (["threshold=abc"], r"threshold=abc: expected float"),
+        (["foo=1"], r"unknown key 'foo'; the keys are: .*threshold"),
+        (["+foo=1"], r"unknown key 'foo'"),
+        (["+seed=1"], r"\+seed: seed is a key of the configuration already"),
+        (["acquisition=thompson"], r"acquisition must be one of .*got 'thompson'"),
+        (["acquisition=all"], r"a mode of the loop, not an acquisition function: pass mode='all'"),
+        (["rater_scale=[5]"], r"rater_scale must be \[low, high\], two finite numbers; got \[5"),
+        (["rater_scale=[10,0]"], r"low < high"),
+        (["task=nowhere.at.all:Task"], r"task 'nowhere.at.all:Task': cannot import 'nowhere.at.all'"),
+        (["rater=telepathy"], r"rater must be one of \('expert', 'terminal', 'web'\)"),
+        (["model=gaussian"], r"reward model must be one of"),
+        (["iterations=0"], r"iterations must be >= 1; got 0"),
+        (["-m", "seed=0,1", "threshold=1,-2"], r"threshold must be >= 0; got -2"),
+        (["resume=true", "run_dir=runs/does/not/exist/at/all"], r"resume=true: the run directory .* does not exist"),
+    ],
+)
+def test_a_config_error_is_one_line_with_status_2(args, pattern):
+    done, seconds = trainer(*args, *TINY, "oracle=false")
+    lines = done.stderr.strip().splitlines()
+    assert done.returncode == 2, done.stderr
+    assert len(lines) == 1 and lines[0].startswith("error: "), done.stderr
+    assert re.search(pattern, lines[0]), lines[0]
+    assert "Traceback" not in done.stderr and done.stdout == ""
+
+
+def test_help_lists_every_key_with_its_meaning():
+    done, _ = trainer("--help")
+    assert done.returncode == 0
+    for f in fields(ActiveExperiment):
+        assert re.search(rf"^  {f.name} \(", done.stdout, flags=re.M), f.name
+    assert "allowed: pi, log_pi, ei, log_ei, ucb" in done.stdout
+    assert "allowed: active, random, all, oracle" in done.stdout
+    # Meanings come from the dataclasses' docstrings: a loop field and an experiment field.
+    assert "lambda: ask only if sigma(o+)/sigma_n > lambda" in done.stdout
+    assert "Continue the stopped run in ``run_dir`` (which must exist)" in done.stdout
+
+
+def test_a_run_whose_rater_runs_out_of_input_exits_nonzero_and_says_how_to_resume(tmp_path):
+    run_dir = tmp_path / "stopped"
+    done, _ = trainer("rater=terminal", f"run_dir={run_dir}", "oracle=false", *TINY)
+    assert done.returncode == 3, done.stderr
+    assert "Stopped: the rater stopped" in done.stderr
+    command = re.search(r"Resume with: (.*)$", done.stderr, flags=re.M).group(1)
+    assert command.startswith("python -m trainers.active_reward rater=terminal")
+    assert command.endswith(f"run_dir={run_dir} resume=true")
+    assert not (run_dir / "summary.json").exists()
+
+
+@pytest.mark.parametrize("launcher", ["joblib", "submitit_local"])
+def test_the_readme_sweep_runs_through_a_launcher(tmp_path, launcher):
+    """``-m acquisition=pi,ei ... hydra/launcher=X`` as the README writes it: one run directory per job."""
+    runs = tmp_path / "runs"
+    done, _ = trainer(
+        "-m",
+        "acquisition=pi,ei",
+        "seed=0",
+        f"hydra/launcher={launcher}",
+        "oracle=false",
+        *TINY,
+        f"run_dir={runs}/" + "${acquisition}_s${seed}",
+        f"hydra.sweep.dir={tmp_path}/sweep",
+        timeout=600,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    for acquisition in ("pi", "ei"):
+        summary = json.loads((runs / f"{acquisition}_s0" / "summary.json").read_text())
+        assert summary["acquisition"] == acquisition and summary["iterations"] == 2
+    assert sorted(p.name for p in runs.iterdir()) == ["ei_s0", "pi_s0"]
