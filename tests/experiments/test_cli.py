@@ -52,7 +52,7 @@ def trainer(*args, cwd=ROOT, stdin=subprocess.DEVNULL, timeout=300):
     ],
 )
 def test_a_config_error_is_one_line_with_status_2(args, pattern):
-    done, seconds = trainer(*args, *TINY, "oracle=false")
+    done, _ = trainer(*args, *TINY, "oracle=false")
     lines = done.stderr.strip().splitlines()
     assert done.returncode == 2, done.stderr
     assert len(lines) == 1 and lines[0].startswith("error: "), done.stderr
