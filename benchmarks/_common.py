@@ -36,9 +36,6 @@ if TYPE_CHECKING:
 RESULTS = Path(__file__).parent / "results"
 
 
-# The machine ---------------------------------------------------------------------------
-
-
 def _cpu_model() -> str:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -107,9 +104,6 @@ def results_machine(path: Path, *, redrawn: bool) -> str:
     return machine_text()
 
 
-# Threads and timing --------------------------------------------------------------------
-
-
 def set_threads(n: int = 1) -> None:
     """Pin torch's thread count: on two shared cores the default can run 25-50x slower."""
     os.environ.setdefault("OMP_NUM_THREADS", str(n))
@@ -134,8 +128,6 @@ def mean_se(values: list[float]) -> tuple[float, float]:
     se = statistics.stdev(values) / math.sqrt(len(values)) if len(values) > 1 else math.nan
     return m, se
 
-
-# Result files --------------------------------------------------------------------------
 
 HISTORY_KEYS = ("iteration", "queries", "true_return", "predicted_return", "noise_std")
 
@@ -166,9 +158,6 @@ def save(stem: str, text: str, payload: Any, *, machine: str | None = None) -> N
     (RESULTS / f"{stem}.txt").write_text(f"{machine or machine_text()}\n{text}\n")
     (RESULTS / f"{stem}.json").write_text(json.dumps(slim(payload), indent=1, default=str))
     print(text)
-
-
-# The active-reward-learning harness ----------------------------------------------------
 
 
 def with_acquisition(base: ActiveConfig, name: str) -> ActiveConfig:
