@@ -12,9 +12,9 @@ The kernel (Sec. 4, eq. 5) is an ARD squared exponential with a small fixed nois
     k(x_i, x_j) = beta exp(-1/2 (x_i - x_j)^T Lambda (x_i - x_j) - 1[i != j] sigma^2 tr(Lambda)),
 
 so ``K_uu = c beta exp(-d/2) + (1 - c) beta I`` and ``K_ru = c beta exp(-d/2)`` with
-``c = exp(-1/2 (2 sigma^2) sum_i lambda_i)`` (``gpirlkernel.m``). Its squared-exponential part is
-GPyTorch's ``ScaleKernel(RBFKernel(ard_num_dims=d))``, with ``Lambda = diag(lengthscale^-2)``
-and ``beta`` the outputscale.
+``c = exp(-1/2 (2 sigma^2) sum_i lambda_i)`` (``gpirlkernel.m``). The kernel and its
+hyperprior are one GPyTorch module, :class:`rewardgp.models.kernels.GPIRLKernel`, shared with the
+GP reward of continuous IOC.
 
 ``u``, ``log Lambda`` and ``log beta`` maximise (eq. 4, ``gpirlopt.m``)
 
@@ -38,18 +38,17 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
-from gpytorch.constraints import Positive
-from gpytorch.kernels import RBFKernel, ScaleKernel
 from torch import Tensor
-from torch.func import functional_call
 
+from rewardgp._progress import progress as _progress
+from rewardgp.irl._report import ObjectiveReport
 from rewardgp.irl.demonstrations import Demonstration
 from rewardgp.irl.maxent import SoftLikelihood, check_features
 from rewardgp.irl.mdp import TabularMDP
+from rewardgp.models.kernels import GPIRLKernel
 from rewardgp.optim import OptimizeResult, minimize
 
-LOG_MAX_INVERSE_WIDTH = math.log(1e100)
-LOG_MAX_SIGNAL = 300.0
+__all__ = ["GPIRLConfig", "GPIRLKernel", "GPIRLResult", "gpirl", "inducing_states"]
 
 
 @dataclass(frozen=True)
@@ -124,61 +123,15 @@ class GPIRLResult:
     def reward_for(self, features: Tensor) -> Tensor:
         """The learned reward on other states (``gpirltransfer.m``): ``S' x d`` -> ``S'``."""
         features = check_features(features, like=self.inducing_features, num_features=self.inducing_features.shape[1])
-        kernel = GPIRLKernel(self.inducing_features.shape[1]).to(self.inducing_features)
+        kernel = GPIRLKernel(self.inducing_features.shape[1], noise=self.noise).to(self.inducing_features)
         log_widths = self.inverse_widths.log()
         log_signal = torch.tensor(math.log(self.signal_variance), dtype=features.dtype, device=features.device)
         with torch.no_grad():
             k_uu, k_uf = kernel.matrices(
-                self.inducing_features, features, log_inverse_widths=log_widths, log_signal=log_signal, noise=self.noise
+                self.inducing_features, features, log_inverse_widths=log_widths, log_signal=log_signal
             )
             alpha, _, _ = _safe_inverse(k_uu, self.inducing_values)
         return k_uf.transpose(0, 1) @ alpha
-
-
-class GPIRLKernel(torch.nn.Module):
-    """GPIRL's kernel: GPyTorch's ARD squared exponential plus the off-diagonal damping.
-
-    The GPyTorch modules keep ``log lengthscale`` and ``log beta`` as raw parameters
-    (exp transforms, as the reference's ``exp`` xforms); :meth:`matrices` evaluates them at
-    given values with ``torch.func.functional_call``, so the optimiser owns the values.
-
-    Args:
-        dim: Feature dimension ``d``.
-    """
-
-    def __init__(self, dim: int) -> None:
-        super().__init__()
-        exp = Positive(transform=torch.exp, inv_transform=torch.log)
-        self.kernel = ScaleKernel(
-            RBFKernel(ard_num_dims=dim, lengthscale_constraint=exp),
-            outputscale_constraint=Positive(transform=torch.exp, inv_transform=torch.log),
-        )
-
-    def forward(self, x1: Tensor, x2: Tensor) -> Tensor:
-        """``beta exp(-1/2 (x1 - x2)^T Lambda (x1 - x2))``, ``n1 x d``, ``n2 x d`` -> ``n1 x n2``."""
-        return self.kernel.forward(x1, x2)
-
-    def matrices(
-        self, inducing: Tensor, states: Tensor, *, log_inverse_widths: Tensor, log_signal: Tensor, noise: float
-    ) -> tuple[Tensor, Tensor]:
-        """``K_uu`` (``m x m``) and ``K_uf`` (``m x S``) with the noise damping (``gpirlkernel.m``)."""
-        # As gpirlkernel.m: lambda <= 1e100 against overflow; and lambda >= 1e-100, where the
-        # reference's exp(log lambda) underflows harmlessly to 0 but GPyTorch's lengthscale
-        # lambda^-1/2 would overflow to inf (and its gradient to nan). Either bound is far
-        # outside any useful value: lambda d^2 <= 1e-100 d^2 is no signal. beta is kept finite
-        # likewise, so that a line search's wild trial point gives a finite, if poor, objective.
-        log_inverse_widths = log_inverse_widths.clamp(-LOG_MAX_INVERSE_WIDTH, LOG_MAX_INVERSE_WIDTH)
-        log_signal = log_signal.clamp(-LOG_MAX_SIGNAL, LOG_MAX_SIGNAL)
-        params = {
-            "kernel.base_kernel.raw_lengthscale": (-0.5 * log_inverse_widths).view(1, -1),
-            "kernel.raw_outputscale": log_signal,
-        }
-        k_uu = functional_call(self, params, (inducing, inducing))
-        k_uf = functional_call(self, params, (inducing, states))
-        damping = torch.exp(-0.5 * noise * log_inverse_widths.exp().sum())
-        eye = torch.eye(inducing.shape[0], dtype=inducing.dtype, device=inducing.device)
-        k_uu = damping * k_uu + (1 - damping) * log_signal.exp() * eye
-        return k_uu, damping * k_uf
 
 
 def inducing_states(
@@ -205,6 +158,7 @@ def gpirl(
     config: GPIRLConfig | None = None,
     generator: torch.Generator | None = None,
     callback: Callable[[str, int, float], None] | None = None,
+    progress: bool | None = None,
 ) -> GPIRLResult:
     """Fit GPIRL to demonstrations (``gpirlrun.m``).
 
@@ -214,9 +168,14 @@ def gpirl(
         demonstrations: The demonstrated trajectories.
         config: Settings; the reference defaults when ``None``.
         generator: Randomness for the inducing states and the random starts.
-        callback: Called as ``callback(stage, index, value)`` after each start (``stage`` is
-            ``"start"``, ``"reset"`` or ``"final"``, ``value`` the negated objective), e.g.
-            for logging.
+        callback: Called as ``callback(stage, index, value)``, ``value`` the log posterior (the
+            negated objective), e.g. for logging: with ``stage`` ``"evaluation"`` at every
+            objective evaluation (line-search trials included; ``index`` counts them over all
+            starts from 0, and the last one's ``value`` is ``result.log_posterior``); after the
+            loose starts once per start with ``"start"``; at the end with ``"reset"`` (the
+            reset restart) and ``"final"``.
+        progress: Show progress, one step per objective evaluation (``None``: unless
+            ``REWARDGP_PROGRESS=0``).
 
     Returns:
         A :class:`GPIRLResult`; ``result.reward`` is the learned reward per training state
@@ -230,24 +189,22 @@ def gpirl(
     s_u = inducing_states(demonstrations, mdp.num_states, count=config.inducing_count, generator=generator)
     x_u = features[s_u.to(device)]
     m = x_u.shape[0]
-    kernel = GPIRLKernel(dim).to(dtype=dtype, device=device)
+    kernel = GPIRLKernel(dim, noise=config.noise).to(dtype=dtype, device=device)
     likelihood = SoftLikelihood(mdp, demonstrations, tolerance=config.tolerance)
 
     def objective(params: dict[str, Tensor]) -> Tensor:
         return -log_posterior(params)
 
     def log_posterior(params: dict[str, Tensor]) -> Tensor:
-        u, log_widths, log_signal = params["u"], params["log_inverse_widths"], params["log_signal"]
-        k_uu, k_uf = kernel.matrices(
-            x_u, features, log_inverse_widths=log_widths, log_signal=log_signal, noise=config.noise
-        )
+        u = params["u"]
+        raw = kernel.raw_from_logs(params["log_inverse_widths"], params["log_signal"])
+        k_uu = kernel.inducing_covariance(x_u, raw)
         if not bool(torch.isfinite(k_uu).all()):
             return torch.full((), -math.inf, dtype=u.dtype, device=u.device)
         alpha, half_log_det, k_inv = _safe_inverse(k_uu, u)
-        gp = -0.5 * (u * alpha).sum() - half_log_det - 0.5 * (k_inv * k_inv).sum() - 0.5 * m * math.log(2 * math.pi)
-        prior = -torch.log1p(log_widths.exp()).sum()
-        reward = k_uf.transpose(0, 1) @ alpha
-        return likelihood(reward) + gp + prior
+        gp = -0.5 * (u * alpha).sum() - half_log_det - 0.5 * m * math.log(2 * math.pi)  # log N(u; 0, K_uu)
+        reward = kernel.cross_covariance(x_u, features, raw).transpose(0, 1) @ alpha
+        return likelihood(reward) + gp + kernel.log_prior(k_inv, raw)
 
     hyper = {
         "log_inverse_widths": torch.full((dim,), math.log(config.ard_init), dtype=dtype, device=device),
@@ -263,9 +220,11 @@ def gpirl(
     n_params = m + dim + 1
     loose = config.restart_tolerance / n_params
     pending = iter(starts[1:])
+    bar = _progress(desc=f"GPIRL ({len(starts)} starts, then the reset and the finish)", enabled=progress, unit="eval")
+    report = ObjectiveReport(bar, None if callback is None else lambda i, v: callback("evaluation", i, v))
 
     first = minimize(
-        objective,
+        report.wrap(objective),
         starts[0],
         restarts=len(starts) - 1,
         sample_init=lambda _g: next(pending),
@@ -282,8 +241,9 @@ def gpirl(
     # Restart from the best u with the hyperparameters reset (deterministic, so once), then
     # finish the better of the two tightly.
     reset = {"u": first.params["u"], **hyper}
+    bar.set_postfix(phase="reset and finish", best_start=f"{max(start_values):.6g}")
     final = minimize(
-        objective,
+        report.wrap(objective),
         first.params,
         restarts=1,
         sample_init=lambda _g: reset,
@@ -293,6 +253,7 @@ def gpirl(
         tolerance_grad=config.final_tolerance / n_params,
         tolerance_change=1e-9,
     )
+    bar.close()
     start_values.append(-final.restart_values[1])
     if callback is not None:
         callback("reset", 0, start_values[-1])
@@ -300,11 +261,7 @@ def gpirl(
     params = final.params
     with torch.no_grad():
         k_uu, k_uf = kernel.matrices(
-            x_u,
-            features,
-            log_inverse_widths=params["log_inverse_widths"],
-            log_signal=params["log_signal"],
-            noise=config.noise,
+            x_u, features, log_inverse_widths=params["log_inverse_widths"], log_signal=params["log_signal"]
         )
         alpha, _, _ = _safe_inverse(k_uu, params["u"])
         reward = k_uf.transpose(0, 1) @ alpha

@@ -22,10 +22,13 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from rewardgp._progress import progress as _progress
+from rewardgp.irl._report import ObjectiveReport
 from rewardgp.irl.ioc import (
     ControlTask,
     StageReward,
     Trajectories,
+    TrueRewardTask,
     action_gradient,
     input_derivatives,
     laplace_terms,
@@ -35,10 +38,10 @@ from rewardgp.irl.ioc import (
 from rewardgp.optim import Interval, minimize
 
 
-def task_reward(task: ControlTask) -> StageReward:
+def task_reward(task: TrueRewardTask) -> StageReward:
     """The task's true reward as a :class:`StageReward` (its ``true_state_reward`` and
     ``true_control_reward``)."""
-    return StageReward(task.true_state_reward, task.true_control_reward)  # type: ignore[attr-defined]
+    return StageReward(task.true_state_reward, task.true_control_reward)
 
 
 def optimize_controls(
@@ -51,6 +54,8 @@ def optimize_controls(
     tolerance_grad: float = 1e-9,
     bounded: bool = True,
     newton_steps: int | None = None,
+    progress: bool | None = None,
+    desc: str = "trajectory optimisation",
 ) -> Tensor:
     """Locally maximise the summed reward over each action sequence, from ``init_controls``.
 
@@ -65,6 +70,9 @@ def optimize_controls(
         bounded: Keep controls inside the task's ``control_bound`` (if any) by a box transform.
         newton_steps: Damped Newton steps after L-BFGS (:func:`newton_polish`); by default the
             task's ``newton_steps`` attribute, or none. Not used with a control bound.
+        progress: Show progress, one step per objective evaluation, then one per Newton step
+            (``None``: unless ``REWARDGP_PROGRESS=0``).
+        desc: What the progress line calls this.
 
     Returns:
         ``N x T x d_u`` optimised controls (detached).
@@ -76,24 +84,35 @@ def optimize_controls(
     def objective(params: dict[str, Tensor]) -> Tensor:
         return -reward.returns(task, Trajectories(starts, params["u"])).sum()
 
-    result = minimize(
-        objective,
-        {"u": init_controls.detach()},
-        constraints=constraints,
-        max_iter=max_iter,
-        tolerance_grad=tolerance_grad,
-        tolerance_change=1e-15,
-        history_size=50,
-    )
+    with _progress(desc=desc, enabled=progress, unit="eval") as bar:
+        result = minimize(
+            ObjectiveReport(bar, None).wrap(objective),
+            {"u": init_controls.detach()},
+            constraints=constraints,
+            max_iter=max_iter,
+            tolerance_grad=tolerance_grad,
+            tolerance_change=1e-15,
+            history_size=50,
+        )
     controls = result.params["u"]
     steps = getattr(task, "newton_steps", 0) if newton_steps is None else newton_steps
     if steps and bound is None:
-        controls = newton_polish(task, reward, Trajectories(starts, controls), steps=steps).controls
+        polished = newton_polish(
+            task, reward, Trajectories(starts, controls), steps=steps, progress=progress, desc=f"{desc}: Newton"
+        )
+        controls = polished.controls
     return controls
 
 
 def newton_polish(
-    task: ControlTask, reward: StageReward, trajectories: Trajectories, *, steps: int = 10, tolerance: float = 1e-9
+    task: ControlTask,
+    reward: StageReward,
+    trajectories: Trajectories,
+    *,
+    steps: int = 10,
+    tolerance: float = 1e-9,
+    progress: bool | None = None,
+    desc: str = "Newton polish",
 ) -> Trajectories:
     """Damped Newton steps ``u <- u - a H^-1 g`` on each trajectory's return, for stationarity.
 
@@ -110,7 +129,10 @@ def newton_polish(
         trajectories: Where to start (e.g. what L-BFGS found).
         steps: Newton steps at most.
         tolerance: Stop when every gradient entry is below this.
+        progress: Show progress, one step per Newton step (``None``: unless ``REWARDGP_PROGRESS=0``).
+        desc: What the progress line calls this.
     """
+    bar = _progress(steps, desc=desc, enabled=progress, unit="step")
     starts, u = trajectories.starts.detach(), trajectories.controls.detach().clone()
     N = u.shape[0]
     damping = torch.zeros(N, dtype=u.dtype, device=u.device)
@@ -144,6 +166,8 @@ def newton_polish(
             improved |= better
         u = new_u
         damping = torch.where(improved, damping / 10.0, torch.maximum(10.0 * damping, floor))
+        bar.update(1)
+    bar.close()
     return Trajectories(starts, u)
 
 
@@ -154,46 +178,62 @@ def best_of_starts(
     inits: Tensor,
     *,
     max_iter: int = 1000,
+    progress: bool | None = None,
+    desc: str = "trajectory optimisation",
 ) -> Tensor:
     """For each start, optimise from each of ``R`` initial action sequences; keep the best.
 
     Args:
+        task: The dynamics and reward inputs.
+        reward: The reward to maximise.
         starts: ``N x d_x``.
         inits: ``R x N x T x d_u`` initial controls.
+        max_iter: L-BFGS iterations.
+        progress: Show progress (:func:`optimize_controls`).
+        desc: What the progress line calls this.
 
     Returns:
         ``N x T x d_u``: per start, the optimised sequence with the highest return under ``reward``.
     """
     R, N = inits.shape[:2]
     flat_starts = starts.unsqueeze(0).expand(R, *starts.shape).reshape(R * N, -1)
-    flat = optimize_controls(task, reward, flat_starts, inits.reshape(R * N, *inits.shape[2:]), max_iter=max_iter)
+    flat = optimize_controls(
+        task,
+        reward,
+        flat_starts,
+        inits.reshape(R * N, *inits.shape[2:]),
+        max_iter=max_iter,
+        progress=progress,
+        desc=desc,
+    )
     with torch.no_grad():
         returns = reward.returns(task, Trajectories(flat_starts, flat)).reshape(R, N)
     best = returns.argmax(0)
     return flat.reshape(R, N, *flat.shape[1:])[best, torch.arange(N)]
 
 
-def initial_controls(task: ControlTask, restarts: int, n: int, *, generator: torch.Generator | None) -> Tensor:
+def initial_controls(task: TrueRewardTask, restarts: int, n: int, *, generator: torch.Generator | None) -> Tensor:
     """``R x n x T x d_u`` starts for :func:`best_of_starts`: zero controls first, then random ones."""
-    random = task.sample_controls(restarts * n, generator=generator)  # type: ignore[attr-defined]
+    random = task.sample_controls(restarts * n, generator=generator)
     random = random.reshape(restarts, n, *random.shape[1:])
     zero = torch.zeros_like(random[:1])
     return torch.cat([zero, random[: restarts - 1]], dim=0) if restarts > 1 else zero
 
 
 def demonstrations(
-    task: ControlTask,
+    task: TrueRewardTask,
     n: int,
     *,
     optimal: str = "local",
     restarts: int = 16,
     generator: torch.Generator | None = None,
     starts: Tensor | None = None,
+    progress: bool | None = None,
 ) -> Trajectories:
     """Examples optimised under the task's true reward.
 
     Args:
-        task: The task (it must give ``sample_starts``, ``sample_controls`` and the true reward).
+        task: The task, with its true reward and samplers.
         n: How many.
         optimal: ``"local"``: one optimisation from random initial controls, so the example is
             only locally optimal; ``"global"``: the best of ``restarts`` optimisations (zero
@@ -201,19 +241,22 @@ def demonstrations(
         restarts: Starts per example for ``"global"``.
         generator: The source of randomness (start states and initial controls).
         starts: Given start states ``n x d_x`` instead of random ones.
+        progress: Show progress (:func:`optimize_controls`; ``None``: unless ``REWARDGP_PROGRESS=0``).
     """
     if optimal not in ("local", "global"):
         raise ValueError(f"optimal must be 'local' or 'global'; got {optimal!r}")
     if n < 1:
         raise ValueError(f"n must be >= 1; got {n}")
     if starts is None:
-        starts = task.sample_starts(n, generator=generator)  # type: ignore[attr-defined]
+        starts = task.sample_starts(n, generator=generator)
     truth = task_reward(task)
+    desc = f"IOC examples ({n}, {optimal}ly optimal)"
     if optimal == "local":
-        init = task.sample_controls(n, generator=generator)  # type: ignore[attr-defined]
-        controls = optimize_controls(task, truth, starts, init)
+        init = task.sample_controls(n, generator=generator)
+        controls = optimize_controls(task, truth, starts, init, progress=progress, desc=desc)
     else:
-        controls = best_of_starts(task, truth, starts, initial_controls(task, restarts, n, generator=generator))
+        inits = initial_controls(task, restarts, n, generator=generator)
+        controls = best_of_starts(task, truth, starts, inits, progress=progress, desc=desc)
     return Trajectories(starts, controls)
 
 
@@ -246,25 +289,30 @@ class RewardLoss:
 
 
 def reward_loss(
-    task: ControlTask,
+    task: TrueRewardTask,
     learned: StageReward,
     starts: Tensor,
     *,
     restarts: int = 8,
     generator: torch.Generator | None = None,
     optimal_paths: Trajectories | None = None,
+    progress: bool | None = None,
 ) -> RewardLoss:
     """The reward loss of ``learned`` from ``starts`` (``N x d_x``).
 
     Both rewards are optimised from the same ``restarts`` initial action sequences per start
     (zero controls and random ones), each keeping its own best; the paths are then scored under
     the true reward. ``optimal_paths`` reuses paths already optimised under the true reward.
+    ``progress`` shows each optimisation's progress (``None``: unless ``REWARDGP_PROGRESS=0``).
     """
     inits = initial_controls(task, restarts, starts.shape[0], generator=generator)
     truth = task_reward(task)
+    n = starts.shape[0]
     if optimal_paths is None:
-        optimal_paths = Trajectories(starts, best_of_starts(task, truth, starts, inits))
-    learned_paths = Trajectories(starts, best_of_starts(task, learned, starts, inits))
+        desc = f"reward loss ({n} starts): the true reward's paths"
+        optimal_paths = Trajectories(starts, best_of_starts(task, truth, starts, inits, progress=progress, desc=desc))
+    desc = f"reward loss ({n} starts): the learned reward's paths"
+    learned_paths = Trajectories(starts, best_of_starts(task, learned, starts, inits, progress=progress, desc=desc))
     with torch.no_grad():
         optimal_return = truth.returns(task, optimal_paths)
         learned_return = truth.returns(task, learned_paths)

@@ -7,10 +7,11 @@ import pytest
 import torch
 
 from rewardgp.irl.demonstrations import Demonstration, sample_demonstrations
-from rewardgp.irl.gpirl import GPIRLConfig, GPIRLKernel, gpirl, inducing_states
+from rewardgp.irl.gpirl import GPIRLConfig, gpirl, inducing_states
 from rewardgp.irl.maxent import maxent_irl
 from rewardgp.irl.metrics import expected_value_difference
 from rewardgp.irl.soft_vi import soft_value_iteration
+from rewardgp.models.kernels import GPIRLKernel
 from rewardgp.tasks.objectworld import objectworld
 
 
@@ -118,3 +119,20 @@ def test_kernel_stays_finite_for_extreme_ard_weights(generator):
     assert torch.isfinite(k_uu).all() and torch.isfinite(k_uf).all()
     (k_uu.sum() + k_uf.sum()).backward()
     assert torch.isfinite(log_widths.grad).all() and torch.isfinite(log_signal.grad).all()
+
+
+def test_gpirl_shows_progress_and_passes_each_objective_value(capsys):
+    world, demos, g = _world_and_demos(5, 4, seed=2)
+    config = GPIRLConfig(initial_rewards=2, inducing_count=8, restart_max_iter=3, final_max_iter=3)
+    seen = []
+    result = gpirl(
+        world.mdp, world.features, demos, config=config, generator=g, progress=True, callback=lambda *a: seen.append(a)
+    )
+    assert "GPIRL" in capsys.readouterr().err
+    evaluations = [(i, v) for stage, i, v in seen if stage == "evaluation"]
+    assert [i for i, _ in evaluations] == list(range(len(evaluations)))
+    # The finishing run's evaluations come last, negated: the log posterior; the last is the result's.
+    finish = [-v for v in result.optimization.values]
+    assert [v for _, v in evaluations[-len(finish) :]] == finish
+    assert evaluations[-1][1] == result.log_posterior
+    assert [stage for stage, _, _ in seen if stage != "evaluation"] == ["start", "start", "reset", "final"]

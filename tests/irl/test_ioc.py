@@ -330,3 +330,20 @@ def test_bad_input_raises_clear_errors():
     with pytest.raises(ValueError, match="scale_prior_mean"):
         ok = Trajectories(torch.zeros(1, 2, dtype=torch.float64), torch.zeros(1, 4, 2, dtype=torch.float64))
         Likelihood(task, LinearReward.for_task(task), ok, scale_prior_mean=0.0)
+
+
+def test_fit_shows_progress_and_passes_each_objective_value(generator, capsys):
+    task = Plane(horizon=4)
+    demos = random_trajectories(task, 3, generator, scale=0.2)
+    model = LinearReward.for_task(task, weight_prior_std=1.0)
+    seen = []
+    result = fit(task, model, demos, max_iter=15, progress=True, callback=lambda i, v: seen.append((i, v)))
+    assert "continuous IOC" in capsys.readouterr().err
+    assert len(result.rounds) == 1  # a feasible start: no dummy, one round
+    assert [i for i, _ in seen] == list(range(result.evaluations))
+    assert seen[-1][1] == result.objective
+    # The objective is the profiled likelihood plus the reward's log prior at the result.
+    likelihood = Likelihood(task, model, demos)
+    with torch.no_grad():
+        expected = likelihood.profile(result.params).objective + model.log_prior(result.params)
+    assert result.objective == pytest.approx(float(expected), rel=1e-12)

@@ -4,7 +4,8 @@ the control cost."""
 
 import torch
 
-from rewardgp.irl.ioc import GPReward, LinearReward, StageReward, discretized_maxent, fit
+from rewardgp.irl.ioc import GPReward, LinearReward, StageReward, fit
+from rewardgp.irl.maxent import discretized_maxent
 from rewardgp.irl.trajopt import demonstrations, reward_loss
 from rewardgp.tasks.plane import Plane
 

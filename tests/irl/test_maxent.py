@@ -31,3 +31,20 @@ def test_maxent_recovers_a_linear_reward_and_its_gradient_vanishes(generator):
     # Transfer is the same linear map on new features.
     other = torch.randn(7, 3, generator=generator, dtype=torch.float64)
     torch.testing.assert_close(result.reward_for(other), other @ result.weights)
+
+
+def test_maxent_shows_progress_and_passes_each_objective_value(generator, capsys, monkeypatch):
+    mdp = random_mdp(12, 3, branch_factor=2, discount=0.9, generator=generator)
+    features = torch.randn(12, 2, generator=generator, dtype=torch.float64)
+    expert = soft_value_iteration(mdp, features @ torch.tensor([1.0, -1.0], dtype=torch.float64)).policy
+    demos = sample_demonstrations(mdp, expert, num_trajectories=20, horizon=5, generator=generator)
+    seen = []
+    result = maxent_irl(mdp, features, demos, progress=True, callback=lambda i, v: seen.append((i, v)))
+    assert "MaxEnt IRL" in capsys.readouterr().err
+    # One call per evaluation, in order, with the maximised value; the last is the result's.
+    assert [i for i, _ in seen] == list(range(len(result.optimization.values)))
+    assert [v for _, v in seen] == [-v for v in result.optimization.values]
+    assert seen[-1][1] == result.log_likelihood  # l2 = 0
+    monkeypatch.setenv("REWARDGP_PROGRESS", "0")
+    maxent_irl(mdp, features, demos, max_iter=2)
+    assert capsys.readouterr().err == ""
