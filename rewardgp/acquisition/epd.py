@@ -12,16 +12,12 @@ R of o. The expectation uses the two sigma points R = mu(o) +/- sigma(o) (Daniel
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import torch
 from botorch.acquisition import AcquisitionFunction
 from botorch.models.model import Model
 from torch import Tensor
 
-#: Maps ``b x n`` reward hypotheses for the batch to ``b x n`` normalised policy-update
-#: weights, one row each (e.g. REPS's :func:`~rewardgp.policy.reps_weights_batch`).
-WeightsFn = Callable[[Tensor], Tensor]
+from rewardgp.acquisition.functions import Acquisition, WeightsFn
 
 
 def weights_kl(new: Tensor, old: Tensor) -> Tensor:
@@ -31,16 +27,17 @@ def weights_kl(new: Tensor, old: Tensor) -> Tensor:
 
 
 class ExpectedPolicyDivergence(AcquisitionFunction):
-    """EPD as a BoTorch acquisition function of ``b x 1 x d`` candidate outcomes.
-
-    Args:
-        model: The reward GP (it must support ``condition_on_observations``).
-        outcomes: ``n x d`` outcomes of the rollouts the policy update weighs.
-        weights_fn: The policy update's weighting of ``b x n`` rewards, e.g.
-            ``lambda r: reps_weights_batch(r, features, epsilon=eps)``.
-    """
+    """EPD as a BoTorch acquisition function of ``b x 1 x d`` candidate outcomes."""
 
     def __init__(self, model: Model, *, outcomes: Tensor, weights_fn: WeightsFn) -> None:
+        """EPD for one policy update; the current weights are computed here, once.
+
+        Args:
+            model: The reward GP (it must support ``condition_on_observations``).
+            outcomes: ``n x d`` outcomes of the rollouts the policy update weighs.
+            weights_fn: The policy update's weighting of ``b x n`` rewards, e.g.
+                ``lambda r: reps_weights_batch(r, features, epsilon=eps)``.
+        """
         super().__init__(model)
         if outcomes.dim() != 2:
             raise ValueError(f"outcomes must be n x d; got shape {tuple(outcomes.shape)}")
@@ -51,6 +48,7 @@ class ExpectedPolicyDivergence(AcquisitionFunction):
         self.current_weights = weights_fn(rewards.unsqueeze(0))[0]
 
     def forward(self, X: Tensor) -> Tensor:
+        """``b`` EPD values of ``b x 1 x d`` candidate outcomes ``X``."""
         if X.dim() != 3 or X.shape[-2] != 1:
             raise ValueError(f"X must be b x 1 x d; got shape {tuple(X.shape)}")
         with torch.no_grad():
@@ -63,3 +61,20 @@ class ExpectedPolicyDivergence(AcquisitionFunction):
         kl = weights_kl(self.weights_fn(rewards), self.current_weights)
         b = X.shape[0]
         return 0.5 * (kl[:b] + kl[b:])
+
+
+class EPDAcquisition(Acquisition):
+    """EPD in a run: at each step, :class:`ExpectedPolicyDivergence` of the batch the policy update weighs."""
+
+    def __call__(
+        self,
+        model: Model,
+        best_f: Tensor,
+        *,
+        candidates: Tensor | None = None,
+        batch: Tensor | None = None,
+        weights_fn: WeightsFn | None = None,
+    ) -> AcquisitionFunction:
+        if batch is None or weights_fn is None:
+            raise ValueError("expected policy divergence needs the batch the policy update weighs and its weights_fn")
+        return ExpectedPolicyDivergence(model, outcomes=batch, weights_fn=weights_fn)

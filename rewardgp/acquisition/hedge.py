@@ -16,20 +16,22 @@ from botorch.acquisition import AcquisitionFunction
 from botorch.models.model import Model
 from torch import Tensor
 
-from rewardgp.acquisition.functions import AcquisitionFactory, acquisition_factory, evaluate_on
+from rewardgp.acquisition.functions import (
+    Acquisition,
+    AcquisitionFactory,
+    WeightsFn,
+    acquisition_factory,
+    evaluate_on,
+)
 
 
-class GPHedge:
+class GPHedge(Acquisition):
     """The GP-Hedge portfolio over named acquisition functions.
 
     Gains are paid in units of the model's rating standard deviation (the posterior mean
     divided by the ``Standardize`` scale when the model has one), so ``eta`` does not
-    depend on the scale the rater uses.
-
-    Args:
-        arms: Factories by name; default PI, EI and UCB as in Hoffman et al. 2011.
-        eta: The Hedge learning rate (``> 0``).
-        generator: The source of randomness for drawing an arm.
+    depend on the scale the rater uses. As an :class:`Acquisition` of a run, a call is
+    :meth:`choose` and :meth:`update` pays the arms after each refit.
     """
 
     def __init__(
@@ -39,6 +41,14 @@ class GPHedge:
         eta: float = 1.0,
         generator: torch.Generator | None = None,
     ) -> None:
+        """A portfolio with zero gains.
+
+        Args:
+            arms: Factories ``(model, best_f) -> AcquisitionFunction`` by name; default PI,
+                EI and UCB (``beta = 2``) as in Hoffman et al. 2011.
+            eta: The Hedge learning rate (``> 0``).
+            generator: The source of randomness for drawing an arm.
+        """
         if eta <= 0:
             raise ValueError(f"eta must be > 0; got {eta}")
         self.arms = (
@@ -60,6 +70,20 @@ class GPHedge:
     def probabilities(self) -> Tensor:
         """``p_k = softmax(eta * g)_k`` over the arms."""
         return torch.softmax(self.eta * self.gains, dim=0)
+
+    def __call__(
+        self,
+        model: Model,
+        best_f: Tensor,
+        *,
+        candidates: Tensor | None = None,
+        batch: Tensor | None = None,
+        weights_fn: WeightsFn | None = None,
+    ) -> AcquisitionFunction:
+        """:meth:`choose` among the ``m x d`` ``candidates`` (required)."""
+        if candidates is None:
+            raise ValueError("GP-Hedge needs the candidates its arms nominate among")
+        return self.choose(model, candidates, best_f)
 
     def choose(self, model: Model, outcomes: Tensor, best_f: Tensor) -> AcquisitionFunction:
         """Let every arm nominate among ``m x d`` candidate outcomes and draw one arm.

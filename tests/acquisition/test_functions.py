@@ -5,7 +5,14 @@ import torch
 from botorch.acquisition import AcquisitionFunction
 from botorch.utils.testing import MockModel, MockPosterior
 
-from rewardgp.acquisition import OutcomeLibrary, acquisition_factory, evaluate_on, incumbent, select_query
+from rewardgp.acquisition import (
+    OutcomeLibrary,
+    RandomScores,
+    acquisition_factory,
+    evaluate_on,
+    incumbent,
+    select_query,
+)
 from rewardgp.models import RewardGP
 
 D64 = torch.float64
@@ -82,3 +89,16 @@ def test_any_botorch_acquisition_function_plugs_in(generator):
     assert selection.query is not None
     assert selection.query.index == int(torch.argmax(std))
     assert not bool(library.rated[selection.query.index])
+
+
+def test_random_scores_are_uniform_and_reproducible():
+    model = MockModel(MockPosterior(mean=torch.zeros(1, 1, 1, dtype=D64)))
+    outcomes = torch.rand(4, 2, dtype=D64)
+    scores = RandomScores(model, generator=torch.Generator().manual_seed(3))
+    values = evaluate_on(scores, outcomes)
+    assert values.shape == (4,) and values.dtype == D64 and bool(((values >= 0) & (values < 1)).all())
+    again = evaluate_on(RandomScores(model, generator=torch.Generator().manual_seed(3)), outcomes)
+    assert torch.equal(values, again)
+    # The nominee, the argmax, is each candidate equally often (sd of a frequency: 0.01).
+    wins = torch.stack([evaluate_on(scores, outcomes).argmax() for _ in range(2000)])
+    assert torch.allclose(torch.bincount(wins, minlength=4) / 2000.0, torch.full((4,), 0.25), atol=0.05)
