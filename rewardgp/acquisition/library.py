@@ -16,15 +16,16 @@ from rewardgp._checks import as_tensor, check_finite, check_nonempty
 
 
 class OutcomeLibrary:
-    """All outcomes observed so far, ``N x d``, each with rollout id, iteration and rating.
-
-    Args:
-        dim: The outcome dimension ``d``.
-        dtype: The dtype outcomes and ratings are stored in (float64 by default).
-        device: Where they live.
-    """
+    """All outcomes observed so far, ``N x d``, each with rollout id, iteration and rating."""
 
     def __init__(self, dim: int, *, dtype: torch.dtype = torch.float64, device: torch.device | str | None = None):
+        """An empty library.
+
+        Args:
+            dim: The outcome dimension ``d``.
+            dtype: The dtype outcomes and ratings are stored in (float64 by default).
+            device: Where they live (CPU by default).
+        """
         if dim < 1:
             raise ValueError(f"dim must be >= 1; got {dim}")
         self.dim = dim

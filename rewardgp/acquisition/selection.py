@@ -23,9 +23,13 @@ class RatingModel(Protocol):
     """What selection needs of a reward model (``RewardGP`` and its subclasses have it)."""
 
     @property
-    def noise_std(self) -> Tensor: ...
+    def noise_std(self) -> Tensor:
+        """The rater noise ``sigma_n``, a scalar in rating units."""
+        ...
 
-    def predict(self, outcomes: Tensor) -> tuple[Tensor, Tensor]: ...
+    def predict(self, outcomes: Tensor) -> tuple[Tensor, Tensor]:
+        """The latent reward's posterior mean and standard deviation at ``m x d`` outcomes, each ``m``."""
+        ...
 
 
 @dataclass(frozen=True)
