@@ -38,6 +38,7 @@ from rewardgp.acquisition import (
 )
 from rewardgp.models import RewardGP
 from rewardgp.policy import EpisodicREPS, LinearGaussianPolicy, mixture_log_importance, reps_weights_batch
+from rewardgp.raters import asker
 from rewardgp.raters.store import RatingStore
 from rewardgp.tasks.base import EpisodicTask, Rollouts
 
@@ -251,7 +252,8 @@ class ActiveRewardLearner:
             values = torch.as_tensor(self.rater.rate(rollouts), dtype=self.library.dtype).reshape(-1)
         else:
             nominated = selection.query if selection is not None else None
-            values = self.store.ask(
+            values = asker.ask(
+                self.store,
                 self.rater,
                 rollouts,
                 rollout_ids=self.library.rollout_ids[indices],

@@ -1,1 +1,6 @@
-"""Raters: the programmed noisy expert, a terminal rater and a web rater; the rating store."""
+"""Raters: the programmed noisy expert, a terminal rater and a web rater; the asker; the rating store and its import/export.
+
+- :mod:`~rewardgp.raters.store`: records every rollout, question and answer (SQLite).
+- :mod:`~rewardgp.raters.asker`: puts the learner's questions to a rater through the store.
+- :mod:`~rewardgp.raters.exchange`: exports a store's ratings to CSV or JSON lines and imports them.
+"""

@@ -3,14 +3,32 @@
 A person's ratings are the scarcest thing an active-reward-learning run has (Daniel et al.
 2014: a few dozen answers train the reward model), so they are written down before the
 learner sees them and are never lost when the run stops, however it stops. The store is a
-write-ahead log beside the learner's checkpoint (:mod:`rewardgp.experiment`): the checkpoint
-holds the state after the last complete iteration, the store holds every question and answer.
-A resumed run loads the checkpoint and re-executes the interrupted iteration; it is
-deterministic, so it reaches the same questions again, and :meth:`RatingStore.ask` then
-answers them from the store instead of asking the rater a second time (with the rater's own
-state as it was after the answer, so a programmed rater's noise stream goes on unchanged).
+log beside the learner's checkpoint (:mod:`rewardgp.experiment`): the checkpoint holds the
+state after the last complete iteration, the store holds every question and answer. A
+resumed run loads the checkpoint and re-executes the interrupted iteration; it is
+deterministic, so it reaches the same questions again, and :func:`rewardgp.raters.asker.ask`
+then answers them from the store instead of asking the rater a second time. The store only
+records: asking is :mod:`rewardgp.raters.asker`'s job, export and import
+:mod:`rewardgp.raters.exchange`'s.
 
-Tables (standard library ``sqlite3``, WAL journal, ``synchronous=FULL``):
+One file holds it all. The store uses SQLite's rollback journal (``journal_mode=DELETE``,
+``synchronous=EXTRA``): every write is one transaction that is in ``ratings.sqlite`` itself,
+synced to disk, when the call returns, so an answer the page or the terminal acknowledges
+cannot be left behind in a side file. The journal (``ratings.sqlite-journal``) exists only
+while a transaction is being written; if a crash leaves one, it belongs to the store: keep it
+beside the file, and the next open rolls the unfinished transaction back. To copy a store
+that a run is using, call :meth:`RatingStore.backup`, which copies one consistent moment
+through SQLite's backup API; a plain file copy is complete only when no write is under way.
+
+Every row carries a SHA-256 checksum of its other columns, written with the row, and the
+table definitions one (meta ``schema_checksum``); each time the store is opened they are
+checked, with SQLite's ``PRAGMA integrity_check``: a file changed in place is refused with
+:class:`StoreCorruptError` naming the rows affected, and an empty, a foreign or a non-SQLite
+file with :class:`NotAStoreError`. A new store is built beside its path and linked into place
+whole, so a store file is never empty. A store of schema version 1 (no checksums, WAL
+journal) is migrated when opened.
+
+Tables:
 
 - ``meta``: the run's configuration, seed, planned iterations and rating scale (JSON values).
 - ``rollouts``: every executed rollout: id, iteration, outcome features, context, parameters
@@ -23,22 +41,23 @@ Tables (standard library ``sqlite3``, WAL journal, ``synchronous=FULL``):
 - ``ratings``: one answer per query: the value (``NULL`` when skipped), who gave it, when,
   and the programmed rater's state after it.
 
-Ratings export to CSV or JSON lines (:meth:`RatingStore.export_ratings`) with their outcome
-features, and import into another store (:meth:`RatingStore.import_ratings`), from which
 :meth:`RatingStore.training_data` gives the ``(outcomes, ratings)`` a
 :class:`~rewardgp.models.RewardGP` is trained on.
 """
 
 from __future__ import annotations
 
-import csv
+import hashlib
 import io
 import json
 import math
+import operator
+import os
 import sqlite3
+import struct
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -49,31 +68,33 @@ from torch import Tensor
 
 from rewardgp.tasks.base import Rollouts
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 KINDS = ("initial", "query", "all", "imported")
-EXPORT_FORMATS = ("csv", "jsonl")
 
 _SCHEMA = """
-CREATE TABLE IF NOT EXISTS meta (
+CREATE TABLE meta (
     key TEXT PRIMARY KEY,
-    value TEXT NOT NULL
+    value TEXT NOT NULL,
+    checksum TEXT
 );
-CREATE TABLE IF NOT EXISTS rollouts (
+CREATE TABLE rollouts (
     rollout_id INTEGER PRIMARY KEY,
     iteration INTEGER NOT NULL,
     outcome TEXT NOT NULL,
     context TEXT,
     parameters TEXT,
     path BLOB,
-    path_shape TEXT
+    path_shape TEXT,
+    checksum TEXT
 );
-CREATE TABLE IF NOT EXISTS renderings (
+CREATE TABLE renderings (
     rollout_id INTEGER PRIMARY KEY REFERENCES rollouts(rollout_id),
     file TEXT NOT NULL,
     media_type TEXT NOT NULL,
-    created REAL NOT NULL
+    created REAL NOT NULL,
+    checksum TEXT
 );
-CREATE TABLE IF NOT EXISTS queries (
+CREATE TABLE queries (
     query_id INTEGER PRIMARY KEY AUTOINCREMENT,
     rollout_id INTEGER NOT NULL UNIQUE REFERENCES rollouts(rollout_id),
     iteration INTEGER NOT NULL,
@@ -81,22 +102,86 @@ CREATE TABLE IF NOT EXISTS queries (
     acquisition_value REAL,
     ratio REAL,
     asked REAL NOT NULL,
-    status TEXT NOT NULL CHECK (status IN ('open', 'answered', 'skipped'))
+    status TEXT NOT NULL CHECK (status IN ('open', 'answered', 'skipped')),
+    checksum TEXT
 );
-CREATE TABLE IF NOT EXISTS ratings (
+CREATE TABLE ratings (
     rating_id INTEGER PRIMARY KEY AUTOINCREMENT,
     query_id INTEGER NOT NULL UNIQUE REFERENCES queries(query_id),
     rollout_id INTEGER NOT NULL,
     value REAL,
     rater TEXT NOT NULL,
     time REAL NOT NULL,
-    rater_state BLOB
+    rater_state BLOB,
+    checksum TEXT
 );
 """
+
+# Each table's columns (without the checksum) in their declared order, with the storage class
+# SQLite keeps a non-NULL value in; the checksum covers exactly these.
+_COLUMNS: dict[str, tuple[tuple[str, str], ...]] = {
+    "meta": (("key", "text"), ("value", "text")),
+    "rollouts": (
+        ("rollout_id", "integer"),
+        ("iteration", "integer"),
+        ("outcome", "text"),
+        ("context", "text"),
+        ("parameters", "text"),
+        ("path", "blob"),
+        ("path_shape", "text"),
+    ),
+    "renderings": (("rollout_id", "integer"), ("file", "text"), ("media_type", "text"), ("created", "real")),
+    "queries": (
+        ("query_id", "integer"),
+        ("rollout_id", "integer"),
+        ("iteration", "integer"),
+        ("kind", "text"),
+        ("acquisition_value", "real"),
+        ("ratio", "real"),
+        ("asked", "real"),
+        ("status", "text"),
+    ),
+    "ratings": (
+        ("rating_id", "integer"),
+        ("query_id", "integer"),
+        ("rollout_id", "integer"),
+        ("value", "real"),
+        ("rater", "text"),
+        ("time", "real"),
+        ("rater_state", "blob"),
+    ),
+}
+_KEYS = {
+    "meta": "key",
+    "rollouts": "rollout_id",
+    "renderings": "rollout_id",
+    "queries": "query_id",
+    "ratings": "rating_id",
+}
+_GENERATED = {"queries": "query_id", "ratings": "rating_id"}  # AUTOINCREMENT: SQLite picks the id
+_SQLITE_HEADER = b"SQLite format 3\x00"
+_INT64_MAX = 2**63 - 1
 
 
 class StoreMismatchError(ValueError):
     """The store does not agree with the run that opened it (another run, or a diverged one)."""
+
+
+class StoreCorruptError(ValueError):
+    """The store's file was changed in place: rows fail their checksum, or SQLite finds it damaged.
+
+    Attributes:
+        rows: For each table with rows that fail their checksum, their keys (empty when SQLite
+            itself reports the damage).
+    """
+
+    def __init__(self, message: str, *, rows: dict[str, list[Any]] | None = None) -> None:
+        super().__init__(message)
+        self.rows = rows or {}
+
+
+class NotAStoreError(ValueError):
+    """The file is not a rating store: empty, not an SQLite database, or one without the store's tables."""
 
 
 class QueryClosedError(ValueError):
@@ -154,6 +239,36 @@ class StoredRating:
     time: float
     outcome: tuple[float, ...]
 
+    def validate(self) -> None:
+        """Check every field's type and range (an answer from outside, before it is stored).
+
+        Raises:
+            ValueError: ``"field 'iteration': must be ..."``, naming the first bad field.
+        """
+        for name in ("query_id", "rollout_id", "iteration"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= _INT64_MAX:
+                raise ValueError(f"field {name!r}: must be an integer from 0 to 2**63 - 1; got {value!r}")
+        if self.kind not in KINDS:
+            raise ValueError(f"field 'kind': must be one of {KINDS}; got {self.kind!r}")
+        if not _is_number(self.value) or math.isinf(self.value):
+            raise ValueError(f"field 'value': must be a finite number (or nan: skipped); got {self.value!r}")
+        if not isinstance(self.rater, str) or not self.rater:
+            raise ValueError(f"field 'rater': must be a non-empty name; got {self.rater!r}")
+        if not _is_number(self.time) or not math.isfinite(self.time):
+            raise ValueError(f"field 'time': must be a finite number of seconds; got {self.time!r}")
+        outcome = self.outcome
+        if (
+            not isinstance(outcome, tuple)
+            or not outcome
+            or not all(_is_number(v) and math.isfinite(v) for v in outcome)
+        ):
+            raise ValueError(f"field 'outcome': must be one or more finite numbers; got {outcome!r}")
+
+
+def _is_number(x: object) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool)
+
 
 def _nan_to_none(x: float | None) -> float | None:
     return None if x is None or math.isnan(float(x)) else float(x)
@@ -177,48 +292,293 @@ def _state_from_bytes(data: bytes) -> Any:
     return torch.load(io.BytesIO(data), weights_only=True)
 
 
-def rater_name(rater: Any) -> str:
-    """The name a rater's answers are recorded under: its ``name`` or its class name."""
-    return str(getattr(rater, "name", type(rater).__name__))
+# ---------------------------------------------------------------------- checksums
+def _checksum(table: str, cells: Iterable[tuple[str, Any]]) -> str:
+    """SHA-256 (hex) of a row: its table and each column's storage class and value, length-prefixed.
+
+    ``cells`` are ``(storage class, value)`` pairs in the table's column order, as SQLite's
+    ``typeof()`` names them; text may come as ``str`` or as its UTF-8 bytes.
+    """
+    digest = hashlib.sha256(table.encode())
+    for storage, value in cells:
+        if storage == "null":
+            data = b""
+        elif storage == "integer":
+            data = str(int(value)).encode()
+        elif storage == "real":
+            data = struct.pack("<d", float(value) + 0.0)  # SQLite keeps -0.0 as 0.0
+        elif storage == "text":
+            data = value if isinstance(value, bytes) else str(value).encode()
+        else:
+            data = bytes(value)
+        digest.update(storage[0].encode() + len(data).to_bytes(8, "little") + data)
+    return digest.hexdigest()
+
+
+def _normalised(table: str, row: dict[str, Any]) -> list[Any]:
+    """The row's values in column order, as SQLite will return them (``nan`` -> ``NULL``)."""
+    values = []
+    for column, storage in _COLUMNS[table]:
+        value = row.get(column)
+        if value is None or (isinstance(value, float) and math.isnan(value)):
+            value = None
+        elif storage == "integer":
+            value = operator.index(value)
+        elif storage == "real":
+            value = float(value)
+        elif storage == "text":
+            if not isinstance(value, str):
+                raise TypeError(f"{table}.{column} takes text; got {type(value).__name__}")
+        else:
+            value = bytes(value)
+        values.append(value)
+    return values
+
+
+def _row_checksum(table: str, values: Sequence[Any]) -> str:
+    cells = (("null" if v is None else storage, v) for v, (_, storage) in zip(values, _COLUMNS[table], strict=True))
+    return _checksum(table, cells)
+
+
+def _typed_select(table: str, *, lead: str | None = None) -> str:
+    """``SELECT key, checksum, typeof(c1), c1, ...``: what a checksum is verified from."""
+    typed = ", ".join(f"typeof({column}), {column}" for column, _ in _COLUMNS[table])
+    return f"SELECT {lead or _KEYS[table]}, checksum, {typed} FROM {table}"
+
+
+def _typed_cells(row: Sequence[Any]) -> list[tuple[str, Any]]:
+    """The ``(storage class, value)`` pairs of a row read with :func:`_typed_select`."""
+    return [(t.decode() if isinstance(t, bytes) else t, v) for t, v in zip(row[2::2], row[3::2], strict=True)]
+
+
+def _stored_checksum_holds(table: str, row: Sequence[Any]) -> bool:
+    stored = row[1].decode(errors="replace") if isinstance(row[1], bytes) else row[1]
+    return stored == _checksum(table, _typed_cells(row))
+
+
+def _insert(c: sqlite3.Connection, table: str, row: dict[str, Any], *, replace: bool = False) -> int:
+    """Insert (or replace) one row with its checksum; returns its rowid."""
+    verb = "INSERT OR REPLACE" if replace else "INSERT"
+    columns = [column for column, _ in _COLUMNS[table]]
+    values = _normalised(table, row)
+    generated = _GENERATED.get(table)
+    if generated is not None and row.get(generated) is None:  # the id is known only once inserted
+        keep = [j for j, column in enumerate(columns) if column != generated]
+        cur = c.execute(
+            f"{verb} INTO {table} ({', '.join(columns[j] for j in keep)}) VALUES ({', '.join('?' * len(keep))})",
+            [values[j] for j in keep],
+        )
+        values[columns.index(generated)] = cur.lastrowid
+        c.execute(f"UPDATE {table} SET checksum = ? WHERE rowid = ?", (_row_checksum(table, values), cur.lastrowid))
+        return int(cur.lastrowid)
+    cur = c.execute(
+        f"{verb} INTO {table} ({', '.join(columns)}, checksum) VALUES ({', '.join('?' * (len(columns) + 1))})",
+        [*values, _row_checksum(table, values)],
+    )
+    return int(cur.lastrowid)
+
+
+def _schema_digest(c: sqlite3.Connection) -> str:
+    """SHA-256 of the store's table and index definitions (``sqlite_master``), kept in meta ``schema_checksum``."""
+    rows = c.execute("SELECT type, name, tbl_name, sql FROM sqlite_master ORDER BY type, name").fetchall()
+    return _checksum("sqlite_master", (("null" if v is None else "text", v) for row in rows for v in row))
+
+
+# ---------------------------------------------------------------------- opening
+def _connect(path: Path) -> sqlite3.Connection:
+    conn = sqlite3.connect(path, check_same_thread=False, isolation_level=None, timeout=30.0)
+    try:
+        mode = conn.execute("PRAGMA journal_mode=DELETE").fetchone()[0]
+    except sqlite3.OperationalError as err:
+        conn.close()
+        raise RuntimeError(
+            f"could not switch {path} to the rollback journal ({err}): another process holds it open in WAL "
+            "mode (a run of an older rewardgp?); stop it and open the store again"
+        ) from err
+    except BaseException:
+        conn.close()
+        raise
+    if str(mode).lower() != "delete":
+        conn.close()
+        raise RuntimeError(f"could not switch {path} to the rollback journal (got {mode!r})")
+    conn.execute("PRAGMA synchronous=EXTRA")  # FULL, and the folder synced when the journal is deleted
+    conn.execute("PRAGMA foreign_keys=ON")
+    return conn
+
+
+def _create(path: Path) -> None:
+    """Create an empty store at ``path`` whole or not at all: built beside it, then linked into place."""
+    partial = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.new")
+    partial.unlink(missing_ok=True)
+    conn = _connect(partial)
+    try:
+        conn.execute("BEGIN IMMEDIATE")
+        for statement in _SCHEMA.split(";"):
+            if statement.strip():
+                conn.execute(statement)
+        _insert(conn, "meta", {"key": "schema_version", "value": json.dumps(SCHEMA_VERSION)})
+        _insert(conn, "meta", {"key": "schema_checksum", "value": json.dumps(_schema_digest(conn))})
+        conn.execute("COMMIT")
+    finally:
+        conn.close()
+    try:
+        os.link(partial, path)  # fails if another process created the store meanwhile: theirs is kept
+    except FileExistsError:
+        pass
+    except OSError:  # a file system without hard links
+        if not path.exists():
+            os.replace(partial, path)
+    finally:
+        partial.unlink(missing_ok=True)
+
+
+def _check_file(path: Path) -> None:
+    """Refuse, by what it is, a file that cannot be a store (before SQLite would make it one)."""
+    if path.is_dir():
+        raise NotAStoreError(f"{path} is a folder, not a rating store")
+    with path.open("rb") as f:
+        head = f.read(len(_SQLITE_HEADER))
+    if not head:
+        raise NotAStoreError(
+            f"{path} is an empty file (0 bytes), not a rating store: it was truncated or replaced; "
+            "restore it from a copy, or move it away to start a new store"
+        )
+    if head != _SQLITE_HEADER:
+        raise NotAStoreError(
+            f"{path} is not a rating store: not an SQLite database (it begins {head!r}; if it was one, its first "
+            "bytes were overwritten: restore it from a copy)"
+        )
 
 
 class RatingStore:
     """The SQLite file of one run's outcomes, renderings, questions and ratings.
 
     Thread-safe (one connection behind a lock), so that a web rater's request handlers can
-    commit answers while the learner waits in :meth:`ask`. Every write is one transaction,
-    durable when the call returns (WAL journal, ``synchronous=FULL``): a process killed at any
-    moment leaves each write either done or not begun.
+    commit answers while the learner waits in :func:`~rewardgp.raters.asker.ask`. Every write
+    is one transaction, in the file and durable when the call returns (rollback journal,
+    ``synchronous=EXTRA``): a process killed at any moment leaves each write either done or
+    not begun, and the file alone holds every finished one.
+
+    Opening checks the whole file: SQLite's integrity check and every row's checksum, in one
+    pass over each table. A store of schema version 1 is migrated (checksums added, WAL
+    journal given up), which needs it not to be open in another process.
 
     Args:
         path: The database file (created with its folder if missing), conventionally
             ``RUN_DIR/ratings.sqlite``.
+
+    Raises:
+        NotAStoreError: If the file is empty, not an SQLite database, or a database without
+            the store's tables (e.g. the main file of a schema-1 store copied without its
+            ``-wal`` file).
+        StoreCorruptError: If rows fail their checksum (naming them) or SQLite finds the file
+            damaged.
+        StoreMismatchError: If the store has a schema version this rewardgp does not read.
     """
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._lock = threading.RLock()
-        self._conn = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None, timeout=30.0)
-        self._conn.row_factory = sqlite3.Row
-        mode = self._conn.execute("PRAGMA journal_mode=WAL").fetchone()[0]
-        if str(mode).lower() != "wal":
-            raise RuntimeError(f"could not switch {self.path} to the WAL journal (got {mode!r})")
-        self._conn.execute("PRAGMA synchronous=FULL")
-        self._conn.execute("PRAGMA foreign_keys=ON")
-        with self._transaction():
-            for statement in _SCHEMA.split(";"):
-                if statement.strip():
-                    self._conn.execute(statement)
-            row = self._conn.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
-            if row is None:
-                self._conn.execute(
-                    "INSERT INTO meta (key, value) VALUES ('schema_version', ?)", (json.dumps(SCHEMA_VERSION),)
+        self._conn: sqlite3.Connection | None = None
+        if not self.path.exists():
+            _create(self.path)
+        _check_file(self.path)
+        try:
+            self._conn = _connect(self.path)
+            self._conn.row_factory = sqlite3.Row
+            self._open()
+        except sqlite3.OperationalError:
+            self.close()
+            raise  # locked, unreadable: not a statement about the contents
+        except sqlite3.DatabaseError as err:
+            self.close()
+            raise StoreCorruptError(f"{self.path} is damaged: SQLite reports {err}") from err
+        except UnicodeDecodeError as err:  # SQLite's message quotes damaged schema text
+            self.close()
+            raise StoreCorruptError(f"{self.path} is damaged: SQLite reports a malformed schema ({err})") from err
+        except BaseException:
+            self.close()
+            raise
+
+    def _open(self) -> None:
+        """Check the schema, migrate an old one, and verify the whole file, in one transaction."""
+        assert self._conn is not None
+        self._conn.text_factory = bytes  # damaged text must not fail to decode before it is reported
+        try:
+            with self._transaction() as c:
+                try:  # the transaction holds the file: an error here is about its contents, not a lock
+                    problems = [r[0].decode(errors="replace") for r in c.execute("PRAGMA integrity_check(20)")]
+                except sqlite3.OperationalError as err:  # e.g. a CHECK constraint whose text was damaged
+                    raise StoreCorruptError(f"{self.path} is damaged: SQLite reports {err}") from err
+                if problems != ["ok"]:
+                    report = "; ".join(p.replace("\n", " ") for p in problems)
+                    raise StoreCorruptError(f"{self.path} is damaged: SQLite's integrity check reports {report}")
+                tables = {
+                    r[0].decode(errors="replace")
+                    for r in c.execute("SELECT name FROM sqlite_master WHERE type = 'table'")
+                }
+                row = (
+                    c.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
+                    if "meta" in tables
+                    else None
                 )
-            elif json.loads(row[0]) != SCHEMA_VERSION:
-                raise StoreMismatchError(
-                    f"{self.path} has schema version {json.loads(row[0])}; this rewardgp reads version {SCHEMA_VERSION}"
-                )
+                if row is None or not set(_COLUMNS) <= tables:
+                    raise NotAStoreError(
+                        f"{self.path} is not a rating store: an SQLite database without the store's tables "
+                        f"(it has {sorted(tables) or 'none'}; the main file of a schema-1 store copied without "
+                        "its -wal file looks like this)"
+                    )
+                try:
+                    version = json.loads(row[0])
+                except ValueError as err:
+                    raise StoreCorruptError(
+                        f"{self.path} is damaged: its schema version {row[0]!r} is unreadable"
+                    ) from err
+                if version not in (1, SCHEMA_VERSION):
+                    raise StoreMismatchError(
+                        f"{self.path} has schema version {version}; this rewardgp reads version {SCHEMA_VERSION} (and 1)"
+                    )
+                if version == 1:
+                    self._migrate_from_1(c)
+                recorded = c.execute("SELECT value FROM meta WHERE key = 'schema_checksum'").fetchone()
+                if recorded is None or recorded[0] != json.dumps(_schema_digest(c)).encode():
+                    raise StoreCorruptError(
+                        f"{self.path} is damaged: its table definitions (sqlite_master) were changed in place"
+                    )
+                self._verify(c)
+        finally:
+            if self._conn is not None:
+                self._conn.text_factory = str
+
+    def _migrate_from_1(self, c: sqlite3.Connection) -> None:
+        """Schema 1 -> 2: a checksum column on every table, computed for the rows already there."""
+        for table in _COLUMNS:
+            c.execute(f"ALTER TABLE {table} ADD COLUMN checksum TEXT")
+        c.execute("UPDATE meta SET value = ? WHERE key = 'schema_version'", (json.dumps(SCHEMA_VERSION),))
+        c.execute("INSERT INTO meta (key, value) VALUES ('schema_checksum', ?)", (json.dumps(_schema_digest(c)),))
+        for table in _COLUMNS:
+            for row in c.execute(_typed_select(table, lead="rowid")).fetchall():
+                checksum = _checksum(table, _typed_cells(row))
+                c.execute(f"UPDATE {table} SET checksum = ? WHERE rowid = ?", (checksum, row[0]))
+
+    def _verify(self, c: sqlite3.Connection) -> None:
+        """Every row's checksum against its columns, one pass over each table."""
+        bad: dict[str, list[Any]] = {}
+        for table in _COLUMNS:
+            for row in c.execute(_typed_select(table)):
+                if not _stored_checksum_holds(table, row):
+                    key = row[0].decode(errors="replace") if isinstance(row[0], bytes) else row[0]
+                    bad.setdefault(table, []).append(key)
+        if bad:
+            where = "; ".join(f"{table} {_KEYS[table]} " + ", ".join(map(str, keys)) for table, keys in bad.items())
+            count = sum(len(keys) for keys in bad.values())
+            rows = f"{count} rows no longer match their" if count > 1 else "1 row no longer matches its"
+            raise StoreCorruptError(
+                f"{self.path} is corrupt: {rows} checksum (changed in place on disk): {where}. "
+                "Restore the store from a copy (RatingStore.backup)",
+                rows=bad,
+            )
 
     # ------------------------------------------------------------------ plumbing
     def __repr__(self) -> str:
@@ -231,11 +591,40 @@ class RatingStore:
         self.close()
 
     def close(self) -> None:
-        """Close the connection (the file stays; WAL contents are checkpointed into it)."""
+        """Close the connection (the file holds everything; no side file is left)."""
         with self._lock:
             if self._conn is not None:
                 self._conn.close()
                 self._conn = None
+
+    def backup(self, path: str | Path) -> Path:
+        """Copy the store, as of one moment, to ``path`` while it stays in use (SQLite's backup API).
+
+        The copy is written beside ``path`` and moved into place when complete, so ``path`` is
+        never a partial store; writes of this and other processes wait while it is taken.
+
+        Args:
+            path: The copy's file (its folder is created; an existing file is replaced).
+
+        Returns:
+            ``path``.
+        """
+        target = Path(path)
+        if target.exists() and target.resolve() == self.path.resolve():
+            raise ValueError(f"backup path must differ from the store's own file {self.path}; got {target}")
+        target.parent.mkdir(parents=True, exist_ok=True)
+        partial = target.with_name(f".{target.name}.{os.getpid()}.{threading.get_ident()}.partial")
+        partial.unlink(missing_ok=True)
+        with self._lock:
+            if self._conn is None:
+                raise ValueError(f"the store {self.path} is closed")
+            dest = sqlite3.connect(partial, isolation_level=None)
+            try:
+                self._conn.backup(dest)
+            finally:
+                dest.close()
+        os.replace(partial, target)
+        return target
 
     @contextmanager
     def _transaction(self) -> Iterator[sqlite3.Connection]:
@@ -256,6 +645,23 @@ class RatingStore:
                 raise ValueError(f"the store {self.path} is closed")
             return self._conn.execute(sql, tuple(args)).fetchall()
 
+    def _update(self, c: sqlite3.Connection, table: str, key: Any, changes: dict[str, Any]) -> None:
+        """Change some columns of one row, checking its checksum first and writing the new one."""
+        row = c.execute(_typed_select(table) + f" WHERE {_KEYS[table]} = ?", (key,)).fetchone()
+        if not _stored_checksum_holds(table, row):
+            raise StoreCorruptError(
+                f"{self.path} is corrupt: {table} {_KEYS[table]} {key} no longer matches its checksum",
+                rows={table: [key]},
+            )
+        columns = [column for column, _ in _COLUMNS[table]]
+        values = _normalised(table, {**dict(zip(columns, row[3::2], strict=True)), **changes})
+        sets = ", ".join(f"{column} = ?" for column in changes)
+        new = [values[columns.index(column)] for column in changes]
+        c.execute(
+            f"UPDATE {table} SET {sets}, checksum = ? WHERE {_KEYS[table]} = ?",
+            (*new, _row_checksum(table, values), key),
+        )
+
     # ------------------------------------------------------------------ meta
     def get_meta(self, key: str, default: Any = None) -> Any:
         """The JSON value stored under ``key``, or ``default``."""
@@ -266,7 +672,7 @@ class RatingStore:
         """Store a JSON-serialisable ``value`` under ``key`` (replacing any previous one)."""
         text = json.dumps(value, sort_keys=True)
         with self._transaction() as c:
-            c.execute("INSERT OR REPLACE INTO meta (key, value) VALUES (?, ?)", (key, text))
+            _insert(c, "meta", {"key": key, "value": text}, replace=True)
 
     def bind_run(self, *, config: dict[str, Any], seed: int, iterations: int) -> None:
         """Record which run this store belongs to, or check that it is that run.
@@ -316,36 +722,33 @@ class RatingStore:
                 p = rollouts.paths[j].detach().cpu().double().contiguous()
                 blob, path = p.numpy().tobytes(), json.dumps(list(p.shape))
             rows.append(
-                (
-                    rid,
-                    int(iteration),
-                    _floats(rollouts.outcomes[j]),
-                    _floats(rollouts.contexts[j]),
-                    _floats(rollouts.parameters[j]),
-                    blob,
-                    path,
-                )
+                {
+                    "rollout_id": rid,
+                    "iteration": int(iteration),
+                    "outcome": _floats(rollouts.outcomes[j]),
+                    "context": _floats(rollouts.contexts[j]),
+                    "parameters": _floats(rollouts.parameters[j]),
+                    "path": blob,
+                    "path_shape": path,
+                }
             )
         with self._transaction() as c:
             for row in rows:
-                old = c.execute("SELECT iteration, outcome FROM rollouts WHERE rollout_id = ?", (row[0],)).fetchone()
+                rid, it, outcome = row["rollout_id"], row["iteration"], row["outcome"]
+                old = c.execute("SELECT iteration, outcome FROM rollouts WHERE rollout_id = ?", (rid,)).fetchone()
                 if old is None:
-                    c.execute(
-                        "INSERT INTO rollouts (rollout_id, iteration, outcome, context, parameters, path, path_shape)"
-                        " VALUES (?, ?, ?, ?, ?, ?, ?)",
-                        row,
-                    )
+                    _insert(c, "rollouts", row)
                     continue
-                same = old[0] == row[1] and torch.allclose(
+                same = old[0] == it and torch.allclose(
                     torch.tensor(json.loads(old[1]), dtype=torch.float64),
-                    torch.tensor(json.loads(row[2]), dtype=torch.float64),
+                    torch.tensor(json.loads(outcome), dtype=torch.float64),
                     rtol=1e-9,
                     atol=1e-12,
                 )
                 if not same:
                     raise StoreMismatchError(
-                        f"rollout {row[0]} is recorded in {self.path} with iteration {old[0]} and outcome {old[1]}; "
-                        f"the run now has iteration {row[1]} and outcome {row[2]}: the run does not reproduce "
+                        f"rollout {rid} is recorded in {self.path} with iteration {old[0]} and outcome {old[1]}; "
+                        f"the run now has iteration {it} and outcome {outcome}: the run does not reproduce "
                         "what the store holds (another run's store, or a nondeterministic run)"
                     )
 
@@ -377,10 +780,8 @@ class RatingStore:
     def add_rendering(self, rollout_id: int, file: str | Path, *, media_type: str = "image/gif") -> None:
         """Record where a rollout's animation was written (replacing an earlier one)."""
         with self._transaction() as c:
-            c.execute(
-                "INSERT OR REPLACE INTO renderings (rollout_id, file, media_type, created) VALUES (?, ?, ?, ?)",
-                (int(rollout_id), str(file), media_type, time.time()),
-            )
+            row = {"rollout_id": int(rollout_id), "file": str(file), "media_type": media_type, "created": time.time()}
+            _insert(c, "renderings", row, replace=True)
 
     def rendering(self, rollout_id: int) -> tuple[Path, str] | None:
         """``(file, media_type)`` of a rollout's recorded animation, or ``None``."""
@@ -424,18 +825,16 @@ class RatingStore:
                 raise StoreMismatchError(f"rollout {rollout_id} was never recorded in {self.path}; record it first")
             row = c.execute("SELECT * FROM queries WHERE rollout_id = ?", (int(rollout_id),)).fetchone()
             if row is None:
-                c.execute(
-                    "INSERT INTO queries (rollout_id, iteration, kind, acquisition_value, ratio, asked, status)"
-                    " VALUES (?, ?, ?, ?, ?, ?, 'open')",
-                    (
-                        int(rollout_id),
-                        int(iteration),
-                        kind,
-                        _nan_to_none(acquisition_value),
-                        _nan_to_none(ratio),
-                        time.time(),
-                    ),
-                )
+                question = {
+                    "rollout_id": int(rollout_id),
+                    "iteration": int(iteration),
+                    "kind": kind,
+                    "acquisition_value": _nan_to_none(acquisition_value),
+                    "ratio": _nan_to_none(ratio),
+                    "asked": time.time(),
+                    "status": "open",
+                }
+                _insert(c, "queries", question)
                 row = c.execute("SELECT * FROM queries WHERE rollout_id = ?", (int(rollout_id),)).fetchone()
             elif row["iteration"] != int(iteration) or row["kind"] != kind:
                 raise StoreMismatchError(
@@ -542,15 +941,16 @@ class RatingStore:
                 if row["status"] != "open":
                     raise QueryClosedError(f"question {query_id} is closed (already {row['status']}); nothing changed")
                 skipped = math.isnan(value)
-                c.execute(
-                    "UPDATE queries SET status = ? WHERE query_id = ?",
-                    ("skipped" if skipped else "answered", query_id),
-                )
-                c.execute(
-                    "INSERT INTO ratings (query_id, rollout_id, value, rater, time, rater_state)"
-                    " VALUES (?, ?, ?, ?, ?, ?)",
-                    (query_id, row["rollout_id"], None if skipped else value, rater, now, state),
-                )
+                self._update(c, "queries", query_id, {"status": "skipped" if skipped else "answered"})
+                answer = {
+                    "query_id": query_id,
+                    "rollout_id": row["rollout_id"],
+                    "value": None if skipped else value,
+                    "rater": rater,
+                    "time": now,
+                    "rater_state": state,
+                }
+                _insert(c, "ratings", answer)
         return [self.rating(q) for q, _ in checked]
 
     _RATING_SQL = (
@@ -600,99 +1000,6 @@ class RatingStore:
             torch.tensor([r.value for r in rated], dtype=torch.float64),
         )
 
-    # ------------------------------------------------------------------ the learner's side
-    def ask(
-        self,
-        rater: Any,
-        rollouts: Rollouts,
-        *,
-        rollout_ids: Tensor | Sequence[int],
-        iteration: int,
-        kind: str,
-        acquisition_value: float = math.nan,
-        ratio: float = math.nan,
-    ) -> Tensor:
-        """Ask ``rater`` about ``rollouts`` through the store; every answer is committed first.
-
-        Questions answered before (a resumed run re-executing its interrupted iteration) are
-        answered from the store and not asked again; a programmed rater's state is then set to
-        what it was after that answer. A :class:`~rewardgp.raters.human.HumanRater` is asked
-        one question at a time, each committed before the next (it may commit its answer
-        itself, as the web rater does before it tells the page "saved"); any other rater
-        rates the open ones in one batch, committed in one transaction with its state.
-
-        Args:
-            rater: ``rate(rollouts) -> n ratings`` (``nan`` = skipped), or a ``HumanRater``.
-            rollouts: ``n`` rollouts (already recorded with :meth:`record_rollouts`).
-            rollout_ids: Their ``n`` ids.
-            iteration: The learner's iteration.
-            kind: ``"initial"``, ``"query"`` or ``"all"``.
-            acquisition_value: u(o+) of a nominated query (one rollout), else ``nan``.
-            ratio: sigma(o+)/sigma_n of a nominated query, else ``nan``.
-
-        Returns:
-            ``n`` ratings as committed (float64, ``nan`` = skipped), read back from the store.
-        """
-        from rewardgp.raters.human import HumanRater, Question
-
-        ids = [int(i) for i in torch.as_tensor(rollout_ids).reshape(-1).tolist()]
-        if len(ids) != len(rollouts):
-            raise ValueError(f"rollout_ids must have length {len(rollouts)} like rollouts; got {len(ids)}")
-
-        def put(rid: int) -> StoredQuery:
-            return self.open_query(
-                rid, iteration=iteration, kind=kind, acquisition_value=acquisition_value, ratio=ratio
-            )
-
-        name = rater_name(rater)
-        if isinstance(rater, HumanRater):
-            scale = [rater.scale.low, rater.scale.high]
-            known = self.get_meta("scale")
-            if known is None:
-                self.set_meta("scale", scale)
-            elif known != scale:
-                raise StoreMismatchError(
-                    f"{self.path} holds ratings on the scale {known[0]:g} .. {known[1]:g}; "
-                    f"the rater asks on {scale[0]:g} .. {scale[1]:g}"
-                )
-            questions = []
-            for j, rid in enumerate(ids):  # a question is put (opened) only when it is shown
-                q = put(rid)
-                questions.append(q)
-                if q.status != "open":
-                    continue
-                expected, at_most = self.expected_queries()
-                question = Question(
-                    query_id=q.query_id,
-                    rollout_id=q.rollout_id,
-                    iteration=q.iteration,
-                    kind=q.kind,
-                    number=q.number,
-                    expected=expected,
-                    at_most=at_most,
-                )
-                value = rater.ask(rollouts[j], question, store=self)
-                if self.query(q.query_id).status == "open":
-                    self.answer(q.query_id, value, rater=name)
-        else:
-            questions = [put(rid) for rid in ids]
-            todo = [j for j, q in enumerate(questions) if q.status == "open"]
-            if todo:
-                values = torch.as_tensor(rater.rate(rollouts[todo])).reshape(-1)
-                if values.shape[0] != len(todo):
-                    raise ValueError(f"the rater returned {values.shape[0]} ratings for {len(todo)} rollouts")
-                state = rater.state_dict() if hasattr(rater, "state_dict") else None
-                self.answer_many(
-                    [(questions[j].query_id, float(values[k])) for k, j in enumerate(todo)],
-                    rater=name,
-                    rater_state=state,
-                )
-            else:  # all answered before: the rater goes on from its state after them
-                state = self.rater_state(questions[-1].query_id)
-                if state is not None and hasattr(rater, "load_state_dict"):
-                    rater.load_state_dict(state)
-        return torch.tensor([self.rating(q.query_id).value for q in questions], dtype=torch.float64)
-
     def verify_library(self, library: Any, *, iteration: int) -> None:
         """Check a checkpoint's library against the store before a run resumes from it.
 
@@ -725,73 +1032,64 @@ class RatingStore:
                     "that the checkpoint lacks: the checkpoint does not belong to this store"
                 )
 
-    # ------------------------------------------------------------------ export and import
-    def export_ratings(self, path: str | Path, *, format: str | None = None) -> Path:
-        """Write every answer with its outcome features to CSV or JSON lines.
+    # ------------------------------------------------------------------ answers from elsewhere
+    def record_answers(self, answers: Sequence[StoredRating], *, origins: Sequence[str] | None = None) -> int:
+        """Record answers given elsewhere (another store's export) with their rollouts' outcomes.
 
-        Columns (CSV) or keys (JSON lines): ``query_id, rollout_id, iteration, kind, value``
-        (empty / ``null`` when skipped), ``rater, time`` and the outcome, as ``outcome_0 ..
-        outcome_{d-1}`` columns or an ``outcome`` list.
+        All or none, in one transaction. Each answer must pass :meth:`StoredRating.validate`,
+        lie on the store's rating scale (meta ``scale``, when it has one) and have an outcome
+        of the store's dimension (that of its rollouts, or of the first answer). A rollout
+        already in the store must have the same outcome, and an answer already there the same
+        value; it is then not added again. A new answer gets a new question id, its question
+        the answer's kind, iteration and time.
 
         Args:
-            path: The file to write.
-            format: ``"csv"`` or ``"jsonl"``; by default from the suffix (``.csv``, else JSON lines).
-        """
-        path = Path(path)
-        format = _format_of(path, format)
-        rows = self.ratings()
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with path.open("w", newline="") as f:
-            if format == "jsonl":
-                for r in rows:
-                    record = {
-                        "query_id": r.query_id,
-                        "rollout_id": r.rollout_id,
-                        "iteration": r.iteration,
-                        "kind": r.kind,
-                        "value": None if math.isnan(r.value) else r.value,
-                        "rater": r.rater,
-                        "time": r.time,
-                        "outcome": list(r.outcome),
-                    }
-                    f.write(json.dumps(record) + "\n")
-            else:
-                d = len(rows[0].outcome) if rows else 0
-                writer = csv.writer(f)
-                writer.writerow(
-                    ["query_id", "rollout_id", "iteration", "kind", "value", "rater", "time"]
-                    + [f"outcome_{i}" for i in range(d)]
-                )
-                for r in rows:
-                    writer.writerow(
-                        [r.query_id, r.rollout_id, r.iteration, r.kind, "" if math.isnan(r.value) else repr(r.value)]
-                        + [r.rater, repr(r.time)]
-                        + [repr(v) for v in r.outcome]
-                    )
-        return path
+            answers: The answers (``query_id`` is not kept: the store numbers its questions).
+            origins: Where each answer comes from (``"ratings.csv, line 3"``), for the error
+                messages; ``"answer i"`` by default.
 
-    def import_ratings(self, path: str | Path, *, format: str | None = None) -> int:
-        """Add the answers of an exported file to this store; returns how many were new.
-
-        The whole file is read and checked before anything is written, and written in one
-        transaction. A rollout already in the store must have the same outcome, and a
-        rating already there the same value (then it is not added again).
+        Returns:
+            How many answers were new.
 
         Raises:
-            ValueError: If the file is malformed or contradicts the store; nothing is changed.
+            ValueError: Naming the answer's origin and the field, if one is invalid or
+                contradicts the store; nothing is changed.
         """
-        records = read_ratings(path, format=format)
+        answers = list(answers)
+        origins = [f"answer {i}" for i in range(len(answers))] if origins is None else list(origins)
+        if len(origins) != len(answers):
+            raise ValueError(f"origins must have length {len(answers)} like answers; got {len(origins)}")
+        for r, origin in zip(answers, origins, strict=True):
+            try:
+                r.validate()
+            except ValueError as err:
+                raise ValueError(f"{origin}, {err}; nothing was changed") from err
         added = 0
         with self._transaction() as c:
-            for r in records:
+            scale = self.get_meta("scale")
+            first = c.execute("SELECT outcome FROM rollouts LIMIT 1").fetchone()
+            dimension = len(json.loads(first[0])) if first is not None else None
+            for r, origin in zip(answers, origins, strict=True):
+                if scale is not None and not math.isnan(r.value) and not scale[0] <= r.value <= scale[1]:
+                    raise ValueError(
+                        f"{origin}, field 'value': {r.value!r} lies outside the store's rating scale "
+                        f"{scale[0]:g} .. {scale[1]:g}; nothing was changed"
+                    )
+                dimension = len(r.outcome) if dimension is None else dimension
+                if len(r.outcome) != dimension:
+                    raise ValueError(
+                        f"{origin}, field 'outcome': {len(r.outcome)} features, but the outcomes in {self.path} "
+                        f"have {dimension}; nothing was changed"
+                    )
                 old = c.execute("SELECT outcome FROM rollouts WHERE rollout_id = ?", (r.rollout_id,)).fetchone()
                 if old is None:
-                    c.execute(
-                        "INSERT INTO rollouts (rollout_id, iteration, outcome) VALUES (?, ?, ?)",
-                        (r.rollout_id, r.iteration, json.dumps(list(r.outcome))),
+                    row = {"rollout_id": r.rollout_id, "iteration": r.iteration, "outcome": json.dumps(list(r.outcome))}
+                    _insert(c, "rollouts", row)
+                elif tuple(json.loads(old[0])) != tuple(float(v) for v in r.outcome):
+                    raise ValueError(
+                        f"{origin}, field 'outcome': rollout {r.rollout_id} has another outcome in the store "
+                        f"{self.path}; nothing was changed"
                     )
-                elif tuple(json.loads(old[0])) != r.outcome:
-                    raise ValueError(f"{path}: rollout {r.rollout_id} has another outcome in the store {self.path}")
                 q = c.execute(
                     "SELECT q.query_id, q.status, r.value FROM queries q LEFT JOIN ratings r ON r.query_id = q.query_id"
                     " WHERE q.rollout_id = ?",
@@ -802,20 +1100,29 @@ class RatingStore:
                         (q["value"] is None and math.isnan(r.value)) or q["value"] == r.value
                     )
                     if not same:
+                        stored = "open" if q["status"] == "open" else _none_to_nan(q["value"])
                         raise ValueError(
-                            f"{path}: rollout {r.rollout_id} is rated {r.value} in the file but "
-                            f"{'open' if q['status'] == 'open' else q['value']} in the store {self.path}"
+                            f"{origin}, field 'value': rollout {r.rollout_id} is rated {r.value} here but {stored} "
+                            f"in the store {self.path}; nothing was changed"
                         )
                     continue
                 skipped = math.isnan(r.value)
-                cur = c.execute(
-                    "INSERT INTO queries (rollout_id, iteration, kind, asked, status) VALUES (?, ?, ?, ?, ?)",
-                    (r.rollout_id, r.iteration, r.kind, r.time, "skipped" if skipped else "answered"),
-                )
-                c.execute(
-                    "INSERT INTO ratings (query_id, rollout_id, value, rater, time) VALUES (?, ?, ?, ?, ?)",
-                    (cur.lastrowid, r.rollout_id, None if skipped else r.value, r.rater, r.time),
-                )
+                question = {
+                    "rollout_id": r.rollout_id,
+                    "iteration": r.iteration,
+                    "kind": r.kind,
+                    "asked": r.time,
+                    "status": "skipped" if skipped else "answered",
+                }
+                query_id = _insert(c, "queries", question)
+                answer = {
+                    "query_id": query_id,
+                    "rollout_id": r.rollout_id,
+                    "value": r.value,
+                    "rater": r.rater,
+                    "time": r.time,
+                }
+                _insert(c, "ratings", answer)
                 added += 1
         return added
 
@@ -826,73 +1133,3 @@ class RatingStore:
         for table in ("meta", "rollouts", "renderings", "queries", "ratings"):
             out[table] = [tuple(r) for r in self._read(f"SELECT * FROM {table} ORDER BY rowid")]
         return out
-
-
-def _format_of(path: Path, format: str | None) -> str:
-    if format is None:
-        format = "csv" if path.suffix.lower() == ".csv" else "jsonl"
-    if format not in EXPORT_FORMATS:
-        raise ValueError(f"format must be one of {EXPORT_FORMATS}; got {format!r}")
-    return format
-
-
-def read_ratings(path: str | Path, *, format: str | None = None) -> list[StoredRating]:
-    """The answers in a file written by :meth:`RatingStore.export_ratings` (CSV or JSON lines).
-
-    Raises:
-        ValueError: Naming the line, if a record lacks a field, has a non-number where a
-            number belongs, an unknown ``kind``, or outcomes of differing lengths.
-    """
-    path = Path(path)
-    format = _format_of(path, format)
-    records: list[StoredRating] = []
-    with path.open(newline="") as f:
-        if format == "jsonl":
-            raw = []
-            for line_no, line in enumerate(f, 1):
-                if not line.strip():
-                    continue
-                try:
-                    obj = json.loads(line)
-                except json.JSONDecodeError as err:
-                    raise ValueError(f"{path}, line {line_no}: not JSON ({err.msg})") from err
-                raw.append((line_no, obj))
-        else:
-            reader = csv.DictReader(f)
-            raw = []
-            for line_no, row in enumerate(reader, 2):
-                columns = sorted((k for k in row if k and k.startswith("outcome_")), key=lambda k: int(k[8:]))
-                obj = dict(row)
-                obj["outcome"] = [row[k] for k in columns]
-                obj["value"] = None if row.get("value") in ("", None) else row["value"]
-                raw.append((line_no, obj))
-    for line_no, obj in raw:
-        try:
-            value = obj["value"]
-            value = math.nan if value is None else float(value)
-            if math.isinf(value):
-                raise ValueError("value must be finite or empty (skipped)")
-            kind = str(obj["kind"])
-            if kind not in KINDS:
-                raise ValueError(f"kind must be one of {KINDS}; got {kind!r}")
-            outcome = tuple(float(v) for v in obj["outcome"])
-            if not outcome or not all(math.isfinite(v) for v in outcome):
-                raise ValueError("outcome must be finite numbers")
-            records.append(
-                StoredRating(
-                    query_id=int(obj["query_id"]),
-                    rollout_id=int(obj["rollout_id"]),
-                    iteration=int(obj["iteration"]),
-                    kind=kind,
-                    value=value,
-                    rater=str(obj["rater"]),
-                    time=float(obj["time"]),
-                    outcome=outcome,
-                )
-            )
-        except (KeyError, TypeError, ValueError) as err:
-            what = f"missing field {err}" if isinstance(err, KeyError) else str(err)
-            raise ValueError(f"{path}, line {line_no}: {what}") from err
-    if len({len(r.outcome) for r in records}) > 1:
-        raise ValueError(f"{path}: the outcomes have differing lengths {sorted({len(r.outcome) for r in records})}")
-    return records

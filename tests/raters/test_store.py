@@ -9,8 +9,10 @@ from _toy import NoisyRater, ToyTask
 from rewardgp.acquisition import OutcomeLibrary
 from rewardgp.active import ActiveConfig, ActiveRewardLearner
 from rewardgp.models import RewardGP
+from rewardgp.raters.asker import ask
+from rewardgp.raters.exchange import export_ratings, import_ratings, read_ratings
 from rewardgp.raters.human import HumanRater
-from rewardgp.raters.store import QueryClosedError, RatingStore, StoreMismatchError, read_ratings
+from rewardgp.raters.store import QueryClosedError, RatingStore, StoreMismatchError
 from rewardgp.tasks.base import Rollouts
 
 
@@ -30,11 +32,13 @@ def store(tmp_path):
         yield s
 
 
-def test_wal_journal_and_tables(store, tmp_path):
+def test_rollback_journal_and_tables_with_checksums(store, tmp_path):
     conn = sqlite3.connect(tmp_path / "ratings.sqlite")
-    assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "delete"  # every commit lands in the file itself
     tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
     assert {"meta", "rollouts", "renderings", "queries", "ratings"} <= tables
+    for table in ("meta", "rollouts", "renderings", "queries", "ratings"):
+        assert "checksum" in {r[1] for r in conn.execute(f"PRAGMA table_info({table})")}
     conn.close()
 
 
@@ -136,14 +140,14 @@ def test_ask_replays_stored_answers_and_the_raters_state(store):
     batch = rollouts(3)
     store.record_rollouts(batch, rollout_ids=[0, 1, 2], iteration=0)
     first = Counting()
-    values = store.ask(first, batch[[0, 2]], rollout_ids=[0, 2], iteration=0, kind="initial")
+    values = ask(store, first, batch[[0, 2]], rollout_ids=[0, 2], iteration=0, kind="initial")
     assert first.calls == 1 and [r.value for r in store.ratings()] == values.tolist()
     # A resumed process: a fresh rater whose state is from before these answers.
     fresh = Counting()
-    replayed = store.ask(fresh, batch[[0, 2]], rollout_ids=[0, 2], iteration=0, kind="initial")
+    replayed = ask(store, fresh, batch[[0, 2]], rollout_ids=[0, 2], iteration=0, kind="initial")
     assert fresh.calls == 0 and torch.equal(replayed, values)
     assert torch.equal(fresh.generator.get_state(), first.generator.get_state())
-    nxt = store.ask(fresh, batch[[1]], rollout_ids=[1], iteration=0, kind="query")
+    nxt = ask(store, fresh, batch[[1]], rollout_ids=[1], iteration=0, kind="query")
     assert float(nxt) == float(first.rate(batch[[1]]))  # the noise stream goes on unchanged
 
 
@@ -168,7 +172,7 @@ def test_a_person_is_asked_one_question_at_a_time(store):
     )
     store.record_rollouts(batch, rollout_ids=[0, 1, 2], iteration=0)
     person = Scripted([6.0, math.nan, 2.0], store)
-    values = store.ask(person, batch, rollout_ids=[0, 1, 2], iteration=0, kind="initial")
+    values = ask(store, person, batch, rollout_ids=[0, 1, 2], iteration=0, kind="initial")
     assert values[0] == 6.0 and math.isnan(values[1]) and values[2] == 2.0
     assert [q.number for q in person.seen] == [1, 2, 3]
     assert person.seen[0].at_most == 2 + 3 * 4 and person.seen[0].expected is None  # no iteration done yet
@@ -205,11 +209,11 @@ def test_export_import_trains_the_same_reward_model(tmp_path, suffix):
     learner, store = small_run(tmp_path)
     outcomes, ratings = learner.library.rated_data()
     assert torch.equal(store.training_data()[0], outcomes) and torch.equal(store.training_data()[1], ratings)
-    file = store.export_ratings(tmp_path / f"ratings{suffix}")
+    file = export_ratings(store, tmp_path / f"ratings{suffix}")
     again = RatingStore(tmp_path / "again.sqlite")
-    assert again.import_ratings(file) == store.num_queries
+    assert import_ratings(again, file) == store.num_queries
     assert again.ratings() == store.ratings()  # values, times, outcomes exactly
-    assert again.import_ratings(file) == 0  # importing twice adds nothing
+    assert import_ratings(again, file) == 0  # importing twice adds nothing
     o2, r2 = again.training_data()
     test = torch.randn(7, 3, generator=torch.Generator().manual_seed(1), dtype=torch.float64) / 3
     mean_a = RewardGP(outcomes, ratings).fit().predict(test)[0]
@@ -221,23 +225,23 @@ def test_export_import_trains_the_same_reward_model(tmp_path, suffix):
 
 def test_import_refuses_contradictions_and_malformed_files(tmp_path):
     _, store = small_run(tmp_path, iterations=1)
-    file = store.export_ratings(tmp_path / "r.jsonl")
+    file = export_ratings(store, tmp_path / "r.jsonl")
     lines = file.read_text().splitlines()
     changed = json.loads(lines[0])
     changed["value"] += 1.0
     (tmp_path / "bad.jsonl").write_text("\n".join([json.dumps(changed), *lines[1:]]) + "\n")
     before = store.snapshot()
     with pytest.raises(ValueError, match=f"rollout {changed['rollout_id']} is rated"):
-        store.import_ratings(tmp_path / "bad.jsonl")
+        import_ratings(store, tmp_path / "bad.jsonl")
     assert store.snapshot() == before
     (tmp_path / "text.jsonl").write_text(lines[0] + "\n" + lines[1].replace('"value": ', '"value": "x" and ') + "\n")
     with pytest.raises(ValueError, match="line 2"):
         read_ratings(tmp_path / "text.jsonl")
     (tmp_path / "nokind.csv").write_text("query_id,rollout_id,iteration,value,rater,time,outcome_0\n1,2,0,3,t,0,0.5\n")
-    with pytest.raises(ValueError, match="line 2: missing field 'kind'"):
+    with pytest.raises(ValueError, match="line 1, field 'kind': the header has no such column"):
         read_ratings(tmp_path / "nokind.csv")
     with pytest.raises(ValueError, match="format must be one of"):
-        store.export_ratings(tmp_path / "r.txt", format="xml")
+        export_ratings(store, tmp_path / "r.txt", format="xml")
     store.close()
 
 

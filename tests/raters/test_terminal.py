@@ -10,6 +10,7 @@ import torch
 from _toy import ToyTask, run_toy
 
 from rewardgp.active import ActiveConfig
+from rewardgp.raters.asker import ask
 from rewardgp.raters.human import RaterClosed
 from rewardgp.raters.store import RatingStore
 from rewardgp.raters.terminal import TerminalRater
@@ -80,7 +81,7 @@ def test_the_animation_is_written_and_recorded(tmp_path):
         read_line, _ = scripted(["3"])
         out = io.StringIO()
         rater = TerminalRater(render=render, render_dir=tmp_path / "renders", read_line=read_line, output=out)
-        assert store.ask(rater, one_rollout(), rollout_ids=[5], iteration=0, kind="initial").tolist() == [3.0]
+        assert ask(store, rater, one_rollout(), rollout_ids=[5], iteration=0, kind="initial").tolist() == [3.0]
         file = tmp_path / "renders" / "rollout_5.gif"
         assert file.read_bytes()[:6] == b"GIF89a" and f"animation: {file}" in out.getvalue()
         assert store.rendering(5) == (file, "image/gif") and calls == [2]

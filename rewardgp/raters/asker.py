@@ -1,0 +1,116 @@
+"""The asker: puts the learner's questions to a rater through the rating store.
+
+The store records; the asker asks (Daniel et al. 2014, Table I, "query the expert"). Every
+answer is committed to the :class:`~rewardgp.raters.store.RatingStore` before the learner
+sees it, and a question the store has answered before (a resumed run re-executing its
+interrupted iteration) is answered from the store instead of being asked again.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+from rewardgp.raters.base import Rater
+from rewardgp.raters.human import HumanRater, Question
+from rewardgp.raters.store import RatingStore, StoredQuery, StoreMismatchError
+from rewardgp.tasks.base import Rollouts
+
+
+def rater_name(rater: object) -> str:
+    """The name a rater's answers are recorded under: its ``name`` or its class name."""
+    return str(getattr(rater, "name", type(rater).__name__))
+
+
+def ask(
+    store: RatingStore,
+    rater: Rater,
+    rollouts: Rollouts,
+    *,
+    rollout_ids: Tensor | Sequence[int],
+    iteration: int,
+    kind: str,
+    acquisition_value: float = math.nan,
+    ratio: float = math.nan,
+) -> Tensor:
+    """Ask ``rater`` about ``rollouts`` through the store; every answer is committed first.
+
+    Questions answered before (a resumed run re-executing its interrupted iteration) are
+    answered from the store and not asked again; a programmed rater's state is then set to
+    what it was after that answer. A :class:`~rewardgp.raters.human.HumanRater` is asked
+    one question at a time, each committed before the next (it may commit its answer
+    itself, as the web rater does before it tells the page "saved"); any other rater
+    rates the open ones in one batch, committed in one transaction with its state.
+
+    Args:
+        store: The run's store, where each question is put and each answer committed.
+        rater: ``rate(rollouts) -> n ratings`` (``nan`` = skipped), or a ``HumanRater``.
+        rollouts: ``n`` rollouts (already recorded with
+            :meth:`~rewardgp.raters.store.RatingStore.record_rollouts`).
+        rollout_ids: Their ``n`` ids.
+        iteration: The learner's iteration.
+        kind: ``"initial"``, ``"query"`` or ``"all"``.
+        acquisition_value: u(o+) of a nominated query (one rollout), else ``nan``.
+        ratio: sigma(o+)/sigma_n of a nominated query, else ``nan``.
+
+    Returns:
+        ``n`` ratings as committed (float64, ``nan`` = skipped), read back from the store.
+    """
+    ids = [int(i) for i in torch.as_tensor(rollout_ids).reshape(-1).tolist()]
+    if len(ids) != len(rollouts):
+        raise ValueError(f"rollout_ids must have length {len(rollouts)} like rollouts; got {len(ids)}")
+
+    def put(rid: int) -> StoredQuery:
+        return store.open_query(rid, iteration=iteration, kind=kind, acquisition_value=acquisition_value, ratio=ratio)
+
+    name = rater_name(rater)
+    if isinstance(rater, HumanRater):
+        scale = [rater.scale.low, rater.scale.high]
+        known = store.get_meta("scale")
+        if known is None:
+            store.set_meta("scale", scale)
+        elif known != scale:
+            raise StoreMismatchError(
+                f"{store.path} holds ratings on the scale {known[0]:g} .. {known[1]:g}; "
+                f"the rater asks on {scale[0]:g} .. {scale[1]:g}"
+            )
+        questions = []
+        for j, rid in enumerate(ids):  # a question is put (opened) only when it is shown
+            q = put(rid)
+            questions.append(q)
+            if q.status != "open":
+                continue
+            expected, at_most = store.expected_queries()
+            question = Question(
+                query_id=q.query_id,
+                rollout_id=q.rollout_id,
+                iteration=q.iteration,
+                kind=q.kind,
+                number=q.number,
+                expected=expected,
+                at_most=at_most,
+            )
+            value = rater.ask(rollouts[j], question, store=store)
+            if store.query(q.query_id).status == "open":
+                store.answer(q.query_id, value, rater=name)
+    else:
+        questions = [put(rid) for rid in ids]
+        todo = [j for j, q in enumerate(questions) if q.status == "open"]
+        if todo:
+            values = torch.as_tensor(rater.rate(rollouts[todo])).reshape(-1)
+            if values.shape[0] != len(todo):
+                raise ValueError(f"the rater returned {values.shape[0]} ratings for {len(todo)} rollouts")
+            state = rater.state_dict() if hasattr(rater, "state_dict") else None
+            store.answer_many(
+                [(questions[j].query_id, float(values[k])) for k, j in enumerate(todo)],
+                rater=name,
+                rater_state=state,
+            )
+        else:  # all answered before: the rater goes on from its state after them
+            state = store.rater_state(questions[-1].query_id)
+            if state is not None and hasattr(rater, "load_state_dict"):
+                rater.load_state_dict(state)
+    return torch.tensor([store.rating(q.query_id).value for q in questions], dtype=torch.float64)
