@@ -82,7 +82,12 @@ class RatingScale:
                 raise ValueError(f"a rating must be a number on the scale {self.describe()}; got {text!r}")
             value = float(text)
         elif isinstance(answer, int | float):
-            value = float(answer)
+            try:
+                value = float(answer)
+            except OverflowError:  # an int beyond float's range; str() of it may itself refuse
+                raise ValueError(
+                    f"a rating must lie on the scale {self.describe()}; got an integer of 309 digits or more"
+                ) from None
         else:
             raise ValueError(f"a rating must be a number on the scale {self.describe()}; got {type(answer).__name__}")
         if not math.isfinite(value):
