@@ -19,6 +19,7 @@ import torch
 from rewardgp.active import ActiveConfig
 from rewardgp.experiments.active import ActiveExperiment
 from rewardgp.experiments.active import run as run_active
+from rewardgp.raters.asker import ask
 from rewardgp.raters.store import RatingStore
 from rewardgp.raters.web import STATIC, WebRater, is_loopback
 from rewardgp.tasks.base import Rollouts
@@ -75,7 +76,7 @@ def asking(tmp_path):
 
     def learner():
         try:
-            result["values"] = store.ask(rater, batch, rollout_ids=[0, 1], iteration=0, kind="initial")
+            result["values"] = ask(store, rater, batch, rollout_ids=[0, 1], iteration=0, kind="initial")
         except BaseException as err:  # surfaced by the test
             result["error"] = err
 
