@@ -18,15 +18,26 @@ question, be a number on the scale (or a skip), and is committed to the run's st
 the page is told "saved"; anything else gets a clear error and changes nothing. The page
 builds its text with ``textContent`` only, so nothing a person types is rendered as HTML, and
 a Content-Security-Policy forbids inline scripts.
+
+Edges. Every error is a JSON ``{"error": ...}``, never an HTML page. A request body is at most
+:data:`MAX_BODY_BYTES` (413 beyond), and an answer's JSON is parsed with bounds that
+``json.loads`` lacks (:func:`parse_answer_body`): nesting, the digits of an integer, no ``NaN``,
+no key twice. A connection that sends nothing for ``idle_timeout_s`` is closed, so idle or
+half-open connections cannot pile up. Listening on a wildcard address (``0.0.0.0``, ``::``)
+prints addresses another machine can open (:func:`reachable_hosts`), and a port in use is a
+:class:`ListenError` before anything starts.
 """
 
 from __future__ import annotations
 
+import errno
 import hmac
 import ipaddress
+import json
 import math
 import re
 import secrets
+import socket
 import sys
 import threading
 import time
@@ -57,6 +68,17 @@ _CSP = (
 )
 _LOOPBACK_NAMES = ("localhost", "127.0.0.1", "[::1]")
 _COLOUR = re.compile(r"^#[0-9a-fA-F]{6}$")
+#: The largest request body the server reads. An answer (``{"query_id": 12, "value": "7.5"}``)
+#: is under 100 bytes; the rest of the limit is slack, not a use.
+MAX_BODY_BYTES = 4096
+_MAX_NESTING = 4  # an answer is one flat object; this leaves room to say "must be a number" of [5]
+_MAX_DIGITS = 20  # a query id fits in 19 (SQLite's rowid); float() of a 309-digit integer overflows
+_ANSWER_KEYS = ("query_id", "value", "skip")
+_SEND_BYTES = 64 * 1024
+
+
+class ListenError(ValueError):
+    """The web rater cannot listen where it was told to (a port in use, an address not of this machine)."""
 
 
 def is_loopback(host: str) -> bool:
@@ -67,6 +89,143 @@ def is_loopback(host: str) -> bool:
         return ipaddress.ip_address(host.strip("[]")).is_loopback
     except ValueError:
         return False
+
+
+def parse_answer_body(body: bytes) -> Any:
+    """The JSON value an answer's body holds, or a ``ValueError`` saying what is wrong with it.
+
+    Stricter than ``json.loads`` where it must be: the body must be UTF-8 (RFC 8259, 8.1);
+    nesting deeper than a few levels is refused before parsing (``json.loads`` recurses, and
+    raises ``RecursionError`` about 1,000 levels down); integers have at most 20 digits (a
+    401-digit one overflows ``float``); ``NaN`` and ``Infinity`` are not JSON; a key given twice
+    is ambiguous (which value would count?).
+
+    Args:
+        body: The request's body (at most :data:`MAX_BODY_BYTES`, which the server enforces).
+
+    Returns:
+        The decoded value (any JSON value; :meth:`WebRater.submit` checks its shape).
+    """
+    try:
+        text = body.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise ValueError(f"the answer is not valid JSON: it is not UTF-8 (byte {err.start})") from None
+    depth = 0
+    in_string = escaped = False
+    for ch in text:  # the depth outside strings, before json.loads would recurse into it
+        if in_string:
+            if escaped:
+                escaped = False
+            elif ch == "\\":
+                escaped = True
+            elif ch == '"':
+                in_string = False
+        elif ch == '"':
+            in_string = True
+        elif ch in "[{":
+            depth += 1
+            if depth > _MAX_NESTING:
+                raise ValueError(
+                    f"the answer nests more than {_MAX_NESTING} levels deep; an answer is one JSON object "
+                    "with query_id and value (or skip)"
+                )
+        elif ch in "]}":
+            depth -= 1
+
+    def integer(literal: str) -> int:
+        digits = len(literal.lstrip("-"))
+        if digits > _MAX_DIGITS:
+            raise ValueError(f"the answer holds an integer of {digits} digits; at most {_MAX_DIGITS} are taken")
+        return int(literal)
+
+    def constant(name: str) -> float:
+        raise ValueError(f"the answer is not valid JSON: {name} is not a JSON number")
+
+    def unique(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for key, value in pairs:
+            if key in out:
+                raise ValueError(f"the answer gives {_short(key)} twice")
+            out[key] = value
+        return out
+
+    try:
+        return json.loads(text, parse_int=integer, parse_constant=constant, object_pairs_hook=unique)
+    except json.JSONDecodeError as err:
+        raise ValueError(f"the answer is not valid JSON: {err.msg} at character {err.pos}") from None
+
+
+class _Input:
+    """A connection's input that reads as ended once a read has timed out.
+
+    After a timeout Python's socket file refuses every later read with an ``OSError``;
+    Werkzeug reads the connection once more after each response (to drain what the client
+    still sends), and would log that refusal as a server error.
+    """
+
+    def __init__(self, raw: Any) -> None:
+        self._raw = raw
+        self._timed_out = False
+
+    def read(self, size: int = -1) -> bytes:
+        return self._guarded(self._raw.read, size)
+
+    def readline(self, size: int = -1) -> bytes:
+        return self._guarded(self._raw.readline, size)
+
+    def _guarded(self, read: Any, size: int) -> bytes:
+        if self._timed_out:
+            return b""
+        try:
+            return read(size)
+        except TimeoutError:
+            self._timed_out = True
+            raise
+
+
+def reachable_hosts(host: str) -> list[str]:
+    """The names another machine can open for a server listening on ``host``.
+
+    A wildcard address (``0.0.0.0``, ``::``) listens on every interface but is no address to
+    open: it becomes this machine's non-loopback addresses of that family (the one its default
+    route leaves by first), or its host name where none is found. Any other host is itself.
+
+    Args:
+        host: The address (or name) the server listens on.
+
+    Returns:
+        One or more host names or addresses, IPv6 ones without brackets.
+    """
+    try:
+        wildcard = ipaddress.ip_address(host.strip("[]")).is_unspecified
+    except ValueError:
+        wildcard = False
+    if not wildcard:
+        return [host]
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    found: list[str] = []
+
+    def keep(address: str) -> None:
+        ip = ipaddress.ip_address(address.split("%")[0])
+        # a link-local address needs a zone (%eth0) that no other machine's browser can use
+        if not (ip.is_loopback or ip.is_unspecified or ip.is_link_local) and str(ip) not in found:
+            found.append(str(ip))
+
+    # "Connecting" a UDP socket sends nothing; it asks the kernel which address the default
+    # route would leave by (a documentation address, never contacted).
+    with socket.socket(family, socket.SOCK_DGRAM) as probe:
+        try:
+            probe.connect(("2001:db8::1", 9) if family == socket.AF_INET6 else ("192.0.2.1", 9))
+            keep(probe.getsockname()[0])
+        except OSError:
+            pass
+    name = socket.gethostname()
+    try:
+        for *_, sockaddr in socket.getaddrinfo(name, None, family, socket.SOCK_STREAM):
+            keep(str(sockaddr[0]))
+    except OSError:
+        pass
+    return found or [socket.getfqdn(name) or name]
 
 
 @dataclass
@@ -98,7 +257,14 @@ class WebRater(HumanRater):
             ``[("#d92626", "via point"), ("#26a633", "goal")]``; colours as ``#rrggbb``.
         frames_every: Render every this many steps of the movement.
         poll_ms: How often the page asks for the next question (ms).
+        idle_timeout_s: Close a connection that makes no progress for this long (seconds): it
+            sends nothing while its request is awaited, or takes nothing of its answer. The page
+            sends each request at once, so this only ends idle and half-open connections.
         output: Where the address is printed (standard output by default).
+
+    Raises:
+        ValueError: If an argument is invalid (at construction).
+        ListenError: From :meth:`start`, if the port is in use or the host is not this machine's.
     """
 
     name = "web"
@@ -119,6 +285,7 @@ class WebRater(HumanRater):
         legend: Sequence[tuple[str, str]] = (),
         frames_every: int = 2,
         poll_ms: int = 500,
+        idle_timeout_s: float = 30.0,
         output: TextIO | None = None,
     ) -> None:
         super().__init__(scale=scale)
@@ -133,6 +300,12 @@ class WebRater(HumanRater):
             )
         if not isinstance(port, int) or isinstance(port, bool) or not 0 <= port <= 65535:
             raise ValueError(f"port must be an integer in 0 .. 65535; got {port!r}")
+        if (
+            isinstance(idle_timeout_s, bool)
+            or not isinstance(idle_timeout_s, int | float)
+            or not (math.isfinite(idle_timeout_s) and idle_timeout_s > 0)
+        ):
+            raise ValueError(f"idle_timeout_s must be a positive number of seconds; got {idle_timeout_s!r}")
         if token is not None and (not isinstance(token, str) or len(token) < 8):
             raise ValueError("token must be a string of at least 8 characters")
         if token is None and (require_token or not self.loopback):
@@ -152,6 +325,7 @@ class WebRater(HumanRater):
             self.legend.append((colour, str(text)))
         self.frames_every = frames_every
         self.poll_ms = int(poll_ms)
+        self.idle_timeout_s = float(idle_timeout_s)
         self.output = output
         self._cond = threading.Condition()
         self._open: _Open | None = None
@@ -162,40 +336,102 @@ class WebRater(HumanRater):
         self._finished = False
         self._server: Any = None
         self._thread: threading.Thread | None = None
+        self._hosts: list[str] = []
 
     # ------------------------------------------------------------------ server
     @property
-    def url(self) -> str:
-        """The page's address (with the token where one is needed)."""
+    def urls(self) -> list[str]:
+        """The page's addresses (with the token where one is needed); on a wildcard host, one per address found."""
         if self._server is None:
             raise ValueError("the web rater is not started; call start() first")
-        host = f"[{self.host}]" if ":" in self.host else self.host
-        base = f"http://{host}:{self.port}/"
-        return base if self.token is None else f"{base}?token={self.token}"
+        out = []
+        for host in self._hosts:
+            base = f"http://[{host}]:{self.port}/" if ":" in host else f"http://{host}:{self.port}/"
+            out.append(base if self.token is None else f"{base}?token={self.token}")
+        return out
+
+    @property
+    def url(self) -> str:
+        """The page's address (with the token where one is needed); the first of :attr:`urls`."""
+        return self.urls[0]
 
     def start(self) -> None:
-        """Start the server in a background thread and print the address (and token)."""
+        """Start the server in a background thread and print the address (and token).
+
+        Raises:
+            ListenError: If the port is in use, or the host is not an address of this machine.
+        """
         if self._server is not None:
             return
         from werkzeug.serving import WSGIRequestHandler, make_server
 
         class Quiet(WSGIRequestHandler):  # the page polls several times a second: no line per request
+            timeout = self.idle_timeout_s  # socketserver sets it on each connection's socket
+
+            def run_wsgi(self) -> None:
+                raw = self.rfile
+                self.rfile = _Input(raw)
+                try:
+                    super().run_wsgi()
+                finally:
+                    self.rfile = raw
+
+            def send_error(self, code: int, message: str | None = None, explain: str | None = None) -> None:
+                # http.server's own refusals (a garbled request line, headers too long), in JSON too
+                body = json.dumps({"error": message or self.responses.get(code, ("error",))[0]}).encode()
+                self.send_response(code, message)
+                self.send_header("Connection", "close")
+                self.send_header("Content-Type", "application/json")
+                self.send_header("Content-Length", str(len(body)))
+                self.end_headers()
+                if self.command != "HEAD":
+                    self.wfile.write(body)
+
             def log_request(self, *args: Any, **kwargs: Any) -> None:
                 pass
 
+            def log_error(self, format: str, *args: Any) -> None:
+                if not format.startswith("Request timed out"):  # an idle connection closed, as meant
+                    super().log_error(format, *args)
+
+        # Bind here, not in make_server: Werkzeug answers a bind failure with sys.exit(1).
+        family = socket.AF_INET6 if ":" in self.host else socket.AF_INET
         try:
-            self._server = make_server(self.host, self.port, self._app(), threaded=True, request_handler=Quiet)
+            listener = socket.create_server((self.host.strip("[]"), self.port), family=family, backlog=128)
         except OSError as err:
-            raise ValueError(
-                f"cannot listen on {self.host}:{self.port} ({err}); pass another port (0: any free one)"
-            ) from err
-        self.port = int(self._server.server_port)
+            raise ListenError(self._listen_failure(err)) from err
+        try:
+            self._server = make_server(
+                self.host,
+                listener.getsockname()[1],
+                self._app(),
+                threaded=True,
+                request_handler=Quiet,
+                fd=listener.fileno(),
+            )
+        finally:
+            listener.close()  # the server holds its own duplicate of the socket
+        self.port = int(self._server.port)
+        self._hosts = reachable_hosts(self.host)
         self._thread = threading.Thread(target=self._server.serve_forever, name="web-rater", daemon=True)
         self._thread.start()
         out = self.output if self.output is not None else sys.stdout
-        print(f"Rate the rollouts in a browser: {self.url}", file=out, flush=True)
+        first, *others = self.urls
+        print(f"Rate the rollouts in a browser: {first}", file=out, flush=True)
+        for other in others:
+            print(f"  or: {other}", file=out, flush=True)
         if self.token is not None:
             print(f"access token: {self.token}", file=out, flush=True)
+
+    def _listen_failure(self, err: OSError) -> str:
+        where = f"port {self.port} on {self.host}"
+        if err.errno == errno.EADDRINUSE:
+            return f"{where} is in use; pass port=0 for any free port, or another port"
+        if err.errno == errno.EACCES:
+            return f"{where} needs privileges this process lacks; pass port=0 for any free port, or one above 1023"
+        if err.errno == errno.EADDRNOTAVAIL or isinstance(err, socket.gaierror):
+            return f"cannot listen on {self.host}: it is not an address of this machine ({err.strerror or err})"
+        return f"cannot listen on {where} ({err.strerror or err}); pass another port (0: any free one)"
 
     def close(self, *, linger_s: float = 0.0) -> None:
         """Tell the page the run is over, wait ``linger_s`` for it to notice, stop the server."""
@@ -244,16 +480,25 @@ class WebRater(HumanRater):
         """Check and apply one answer from the page: ``(HTTP status, JSON reply)``.
 
         ``payload`` is the decoded JSON body: ``{"query_id": int, "value": number or text}``
-        or ``{"query_id": int, "skip": true}``. Refused answers change nothing.
+        or ``{"query_id": int, "skip": true}`` (``skip`` a JSON boolean, never with a value).
+        Refused answers change nothing.
         """
         if not isinstance(payload, dict):
             return 400, {"error": "the answer must be a JSON object with query_id and value (or skip)"}
         qid = payload.get("query_id")
         if isinstance(qid, bool) or not isinstance(qid, int):
             return 400, {"error": f"query_id must be an integer; got {_short(qid)}"}
+        unknown = sorted(set(payload) - set(_ANSWER_KEYS))
+        if unknown:
+            return 400, {
+                "error": f"the answer has unknown fields {_short(unknown)}; it takes query_id and value (or skip); "
+                "nothing changed"
+            }
         skip = payload.get("skip", False)
-        if skip not in (True, False):
-            return 400, {"error": "skip must be true or false"}
+        if not isinstance(skip, bool):  # not 1 or 0: a skip is meant or it is not
+            return 400, {"error": f"skip must be true or false; got {_short(skip)}; nothing changed"}
+        if skip and "value" in payload:
+            return 400, {"error": "an answer skips or gives a value, not both; nothing changed"}
         with self._cond:
             current = self._open
             if current is None or current.question.query_id != qid:
@@ -333,8 +578,12 @@ class WebRater(HumanRater):
     # ------------------------------------------------------------------ the Flask app
     def _app(self) -> Any:
         from flask import Flask, Response, jsonify, request, send_from_directory
+        from werkzeug.exceptions import ClientDisconnected, HTTPException, RequestEntityTooLarge
 
         app = Flask("rewardgp.raters.web", static_folder=None)
+        # One byte over: Werkzeug cuts a chunked body at the limit without a word, so a body that
+        # reaches it is one that was too long (api_answer says so); a longer Content-Length is 413 at once.
+        app.config["MAX_CONTENT_LENGTH"] = MAX_BODY_BYTES + 1
 
         def refuse(status: int, message: str) -> Response:
             response = jsonify({"error": message})
@@ -355,6 +604,24 @@ class WebRater(HumanRater):
                 if not hmac.compare_digest(given.encode(), self.token.encode()):
                     return refuse(401, "this rater needs the access token printed when it started (?token=...)")
             return None
+
+        @app.errorhandler(HTTPException)  # Flask's and Werkzeug's errors, JSON like ours
+        def http_error(err: HTTPException) -> Response:
+            code = err.code or 500
+            if code == 413:
+                message = f"the request's body is over {MAX_BODY_BYTES} bytes; an answer is one small JSON object"
+            elif code == 404:
+                message = f"there is nothing at {request.path}"
+            elif code == 405:
+                message = f"{request.method} is not allowed on {request.path}"
+            elif code >= 500:
+                message = "the rater failed on this request (its log says why)"
+            else:
+                message = f"{err.name}: {err.description}"
+            response = refuse(code, message + ("; nothing changed" if code < 500 and request.method == "POST" else ""))
+            if code == 405 and getattr(err, "valid_methods", None):
+                response.headers["Allow"] = ", ".join(err.valid_methods)
+            return response
 
         @app.after_request
         def headers(response: Response) -> Response:
@@ -380,11 +647,18 @@ class WebRater(HumanRater):
         def api_answer() -> Response:
             if not request.is_json:
                 return refuse(415, "an answer must be sent as JSON (application/json)")
-            payload = request.get_json(silent=True)
-            if payload is None:
-                return refuse(400, "the answer is not valid JSON")
-            status, body = self.submit(payload)
-            response = jsonify(body)
+            try:
+                data = request.get_data(cache=False)
+            except ClientDisconnected:  # Werkzeug's word for a read that timed out or a client gone
+                return refuse(408, f"the answer did not arrive within {self.idle_timeout_s:g} s; nothing changed")
+            if len(data) > MAX_BODY_BYTES:
+                raise RequestEntityTooLarge()  # answered by http_error
+            try:
+                payload = parse_answer_body(data)
+            except ValueError as err:
+                return refuse(400, f"{err}; nothing changed")
+            status, reply = self.submit(payload)
+            response = jsonify(reply)
             response.status_code = status
             return response
 
@@ -394,7 +668,11 @@ class WebRater(HumanRater):
                 data = self._media.get(query_id)
             if data is None:
                 return refuse(404, f"no animation for question {query_id}")
-            return Response(data, mimetype="image/gif")
+            # In pieces: the idle timeout bounds each send, so a slow link gets it per piece, not for the whole.
+            pieces = (data[i : i + _SEND_BYTES] for i in range(0, len(data), _SEND_BYTES))
+            response = Response(pieces, mimetype="image/gif")
+            response.content_length = len(data)
+            return response
 
         return app
 
