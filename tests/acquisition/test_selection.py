@@ -1,3 +1,5 @@
+import math
+
 import pytest
 import torch
 from botorch.acquisition import AcquisitionFunction
@@ -30,16 +32,81 @@ def make(generator, n=20, rated=6):
     return library, model
 
 
-def test_never_returns_a_rated_outcome(generator):
-    for trial in range(20):
+def closed_form(name, model, library):
+    """log PI, log EI or UCB (beta = 2) at every library outcome, by their formulas, and the std.
+
+    PI and EI in logs: far below the incumbent they underflow to ties at 0, which their logs,
+    ordered the same way, do not.
+    """
+    best = model.predict(library.rated_data()[0])[0].max()
+    mean, std = model.predict(library.outcomes)
+    z = (mean - best) / std
+    if name == "pi":
+        return torch.special.log_ndtr(z), std
+    if name == "ei":
+        # z Phi(z) + phi(z) = phi(z) (1 + z Phi(z) / phi(z)), Phi / phi = sqrt(pi / 2) erfcx(-z / sqrt 2).
+        mills = math.sqrt(math.pi / 2) * torch.special.erfcx(-z / math.sqrt(2))
+        log_phi = -0.5 * z**2 - 0.5 * math.log(2 * math.pi)
+        return torch.log(std) + log_phi + torch.log1p(z * mills), std
+    return mean + math.sqrt(2.0) * std, std
+
+
+def expected(values, std, noise, rated, *, threshold, top_k):
+    """Table I by hand: the first of the top_k by value that is unrated with sigma/sigma_n > lambda."""
+    order = sorted(range(len(values)), key=lambda i: -float(values[i]))
+    for i in order[:top_k]:
+        if not bool(rated[i]) and float(std[i]) / noise > threshold:
+            return i, "query", order[0]
+    return None, "rated" if bool(rated[order[0]]) else "certain", order[0]
+
+
+def test_selection_is_table_one_by_hand():
+    reasons = []
+    for trial in range(12):
         g = torch.Generator().manual_seed(trial)
-        library, model = make(g, n=15, rated=int(torch.randint(1, 14, (1,), generator=g)))
+        library, model = make(g, n=15, rated=int(torch.randint(2, 14, (1,), generator=g)))
+        noise = float(model.noise_std)
         for name in ("pi", "ei", "ucb"):
+            values, std = closed_form(name, model, library)
             acq = acquisition_factory(name)(model, incumbent(model, library.rated_data()[0]))
-            for top_k in (1, 3, 15):
-                selection = select_query(model, library, acq, threshold=0.0, top_k=top_k)
-                if selection.query is not None:
-                    assert not bool(library.rated[selection.query.index])
+            ratios = (std / noise).sort().values
+            middle = float(ratios[6:8].mean())  # between two outcomes' ratios, at neither
+            for top_k, threshold in ((1, 0.0), (3, 0.0), (15, 0.0), (1, middle), (3, middle)):
+                index, reason, nominee = expected(values, std, noise, library.rated, threshold=threshold, top_k=top_k)
+                selection = select_query(model, library, acq, threshold=threshold, top_k=top_k)
+                assert (selection.reason, selection.nominee) == (reason, nominee), (trial, name, top_k, threshold)
+                if index is None:
+                    assert selection.query is None
+                else:
+                    assert selection.query.index == index and not bool(library.rated[index])
+                    value = float(values[index]) if name == "ucb" else math.exp(float(values[index]))
+                    assert selection.query.acquisition_value == pytest.approx(value, rel=1e-8)
+                reasons.append(reason)
+    assert {"query", "rated", "certain"} <= set(reasons)  # every branch was taken
+
+
+def test_a_clearly_uncertain_candidate_is_asked_about():
+    # Six ratings in one corner and an unrated outcome at the far corner, where the posterior
+    # standard deviation is near the prior's.
+    x = torch.tensor(
+        [[0.0, 0.0], [0.1, 0.0], [0.0, 0.1], [0.1, 0.1], [0.05, 0.05], [0.2, 0.15], [0.12, 0.08], [1.0, 1.0]],
+        dtype=D64,
+    )
+    library = OutcomeLibrary(2)
+    library.add(x, iteration=0)
+    for i in range(6):
+        library.rate(i, float(torch.sin(4 * x[i]).sum()))
+    model = RewardGP(*library.rated_data()).fit()
+    values, std = closed_form("ucb", model, library)
+    noise = float(model.noise_std)
+    assert int(values.argmax()) == 7 and float(std[7]) / noise > 2.0  # the case is as built
+    acq = acquisition_factory("ucb")(model, incumbent(model, library.rated_data()[0]))
+    asked = select_query(model, library, acq, threshold=2.0)
+    assert asked.reason == "query" and asked.query.index == 7 and asked.nominee == 7
+    assert asked.query.std == pytest.approx(float(std[7]), rel=1e-8)
+    assert asked.query.ratio == pytest.approx(float(std[7]) / noise, rel=1e-8)
+    silent = select_query(model, library, acq, threshold=float(std[7]) / noise + 1.0)
+    assert silent.query is None and silent.reason == "certain" and silent.nominee == 7
 
 
 def test_the_lambda_rule(generator):
