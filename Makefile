@@ -30,7 +30,7 @@ test: lint
 	OMP_NUM_THREADS=$(THREADS) MKL_NUM_THREADS=$(THREADS) MUJOCO_GL=egl $(PY) -m pytest
 
 demo: $(STAMP)
-	OMP_NUM_THREADS=2 MUJOCO_GL=egl $(PY) -m trainers.active_reward seed=0 run_dir=runs/demo
+	OMP_NUM_THREADS=2 MUJOCO_GL=egl $(PY) -m trainers.active_reward seed=0 run_dir=runs/demo/$$(date +%Y%m%d-%H%M%S)
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

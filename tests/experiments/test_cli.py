@@ -52,7 +52,8 @@ def trainer(*args, cwd=ROOT, stdin=subprocess.DEVNULL, timeout=300):
     ],
 )
 def test_a_config_error_is_one_line_with_status_2(args, pattern):
-    done, _ = trainer(*args, *TINY, "oracle=false")
+    given = {a.split("=", 1)[0] for a in args}
+    done, _ = trainer(*args, *(a for a in [*TINY, "oracle=false"] if a.split("=", 1)[0] not in given))
     lines = done.stderr.strip().splitlines()
     assert done.returncode == 2, done.stderr
     assert len(lines) == 1 and lines[0].startswith("error: "), done.stderr
