@@ -1,12 +1,12 @@
 import json
-import math
 
 import pytest
 import torch
-from _toy import NoisyRater, ToyTask, run_toy
+from _toy import A, NoisyRater, ToyTask, run_toy
 
 from rewardgp.active import ActiveConfig, ActiveRewardLearner
 from rewardgp.experiments.active import ratings_to_close
+from rewardgp.policy import LinearGaussianPolicy
 
 
 def config(**kw):
@@ -68,15 +68,22 @@ def test_all_rates_every_rollout():
 
 
 @pytest.mark.parametrize("acquisition", ["pi", "log_pi", "ei", "log_ei", "ucb", "hedge", "epd", "random"])
-def test_each_acquisition_runs_and_never_asks_twice(acquisition):
+def test_each_acquisition_learns_and_never_asks_twice(acquisition):
     task = ToyTask()
     mode = {"mode": "random"} if acquisition == "random" else {"acquisition": acquisition}
-    learner = ActiveRewardLearner(task, NoisyRater(task), config(**mode, threshold=0.5, candidates="all"), seed=2)
-    for _ in range(3):
+    cfg = config(**mode, threshold=0.5, candidates="all", top_k=5)
+    learner = ActiveRewardLearner(task, NoisyRater(task), cfg, seed=2)
+    initial = learner.evaluate()
+    for _ in range(8):
         learner.step()
     ids = [r.rollout_id for r in learner.ratings]
     assert len(ids) == len(set(ids)) and learner.num_queries >= 2
-    assert learner.evaluate() > -10
+    # The best policy with the covariance learnt has mean W = A (_toy's docstring); all returns
+    # on the same evaluation noise. With ratings that are noise, or random rewards for REPS,
+    # no acquisition closes half of this gap.
+    optimum = learner.evaluate(LinearGaussianPolicy(weights=A, covariance=learner.policy.covariance))
+    closed = (learner.evaluate() - initial) / (optimum - initial)
+    assert closed > 0.75, (initial, learner.evaluate(), optimum)
 
 
 def test_same_seed_same_summary(tmp_path):
@@ -180,7 +187,14 @@ def test_bad_config():
         ActiveConfig(threshold=-1.0)
     with pytest.raises(ValueError, match="initial_ratings must be >= 2"):
         ActiveConfig(initial_ratings=1)
-    assert math.isfinite(ActiveConfig().threshold)
+
+
+def test_the_defaults_are_the_readme_s_choice():
+    # README: "the default (UCB, lambda = 1.5)" (Results on the via-point task), the argmax among
+    # this iteration's rollouts (Where it departs from the papers, 2).
+    default = ActiveConfig()
+    assert (default.mode, default.acquisition, default.threshold) == ("active", "ucb", 1.5)
+    assert (default.candidates, default.top_k) == ("current", 1)
 
 
 def test_via_point_learns_from_ratings_on_a_tiny_budget():
