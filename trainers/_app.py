@@ -216,6 +216,34 @@ def _resume_command(name: str, argv: list[str], run_dir: str) -> str:
     return shlex.join(["python", "-m", f"trainers.{name}", *keep, f"run_dir={run_dir}", "resume=true"])
 
 
+def _bound_overrides(argv: list[str], cls: type) -> list[str]:
+    """``resume=true run_dir=DIR``: the keys DIR's run is bound to that the command line does not give.
+
+    A resumed run continues as it was started; a bound key given with another value is refused
+    by the run (naming the key and both values), one not given is taken from the run.
+    """
+    import json
+
+    from rewardgp.experiments.rundir import read_binding
+
+    given = {a.split("=", 1)[0].lstrip("+"): a.split("=", 1)[1] for a in argv if "=" in a}
+    if given.get("resume", "").lower() != "true" or "run_dir" not in given or not Path(given["run_dir"]).is_dir():
+        return []
+    try:
+        binding = read_binding(given["run_dir"]) or {}
+    except ValueError:
+        return []  # the run refuses it with the reason
+    names = {f.name for f in dataclasses.fields(cls)}
+    extra = []
+    for key, value in binding.items():
+        if key in given or key not in names:
+            continue
+        if isinstance(value, dict) and "sha256" in value:
+            value = value["path"]
+        extra.append(f"{key}={json.dumps(value)}")
+    return extra
+
+
 def fail(message: str, status: int = EXIT_CONFIG) -> typing.NoReturn:
     """Print ``error: message`` on stderr and exit with ``status``."""
     print(f"error: {message}", file=sys.stderr)
@@ -255,6 +283,7 @@ def hydra_main(
         sys.exit(0)
     if os.environ.get("REWARDGP_SMOKE") == "1" and smoke:
         argv = [a for a in argv if a.split("=", 1)[0] not in smoke] + [f"{k}={v}" for k, v in smoke.items()]
+    argv = argv + _bound_overrides(argv, config_cls)
     try:
         check_overrides(config_cls, argv, defaults=defaults)
     except ConfigError as err:

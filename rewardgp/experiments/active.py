@@ -151,7 +151,8 @@ class ActiveExperiment(ActiveConfig):
         answers are read, with the starting reward model's content hash."""
         values = {k: v for k, v in asdict(self).items() if k not in UNBOUND_KEYS}
         if self.reward_model is not None:
-            values["reward_model"] = hashlib.sha256(Path(self.reward_model).read_bytes()).hexdigest()
+            digest = hashlib.sha256(Path(self.reward_model).read_bytes()).hexdigest()
+            values["reward_model"] = {"sha256": digest, "path": self.reward_model}
         return values
 
 

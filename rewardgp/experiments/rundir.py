@@ -87,24 +87,39 @@ def _plain(value: Any) -> Any:
     return json.loads(json.dumps(value, sort_keys=True))
 
 
+def _content(value: Any) -> Any:
+    """What is compared: a file's content hash where a value names a file (``{"sha256", "path"}``)."""
+    return value["sha256"] if isinstance(value, dict) and "sha256" in value else value
+
+
+def read_binding(path: str | os.PathLike) -> dict[str, Any] | None:
+    """The configuration the run directory ``path`` is bound to, or ``None`` if it is not bound yet.
+
+    A bound file (the starting reward model) is ``{"sha256": ..., "path": ...}``.
+    """
+    file = Path(path) / BINDING
+    if not file.exists():
+        return None
+    try:
+        return json.loads(file.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise RunDirectoryError(f"{file} is not a run's binding ({err}); it cannot be resumed safely") from None
+
+
 def check_binding(directory: RunDirectory, bound: dict[str, Any]) -> None:
     """Bind ``directory`` to ``bound`` (the first time), or check that it is bound to it.
 
     Raises:
         RunDirectoryError: A bound key differs, naming the key and both values.
     """
-    path = directory.path / BINDING
     bound = _plain(bound)
-    if not path.exists():
-        write_json(path, bound)
+    old = read_binding(directory.path)
+    if old is None:
+        write_json(directory.path / BINDING, bound)
         return
-    try:
-        old = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as err:
-        raise RunDirectoryError(f"{path} is not a run's binding ({err}); it cannot be resumed safely") from None
     for key in sorted(set(old) | set(bound)):
         before, now = old.get(key, "<absent>"), bound.get(key, "<absent>")
-        if before != now:
+        if _content(before) != _content(now):
             raise RunDirectoryError(
                 f"{directory.path} was started with {key}={json.dumps(before)}; this run has {key}={json.dumps(now)}: "
                 f"resume with the same {key}, or start a new run_dir"

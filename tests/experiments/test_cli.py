@@ -104,3 +104,22 @@ def test_the_readme_sweep_runs_through_a_launcher(tmp_path, launcher):
         summary = json.loads((runs / f"{acquisition}_s0" / "summary.json").read_text())
         assert summary["acquisition"] == acquisition and summary["iterations"] == 2
     assert sorted(p.name for p in runs.iterdir()) == ["ei_s0", "pi_s0"]
+
+
+def test_resume_takes_the_run_configuration_and_refuses_a_changed_key(tmp_path):
+    run_dir = tmp_path / "run"
+    started = ["acquisition=ei", "rater_noise=0.1", "rater_scale=[0,10]", "oracle=false", *TINY, f"run_dir={run_dir}"]
+    first, _ = trainer(*started)
+    assert first.returncode == 0, first.stderr
+    grown, _ = trainer(f"run_dir={run_dir}", "resume=true", "iterations=3", "oracle=false", "progress=false")
+    assert grown.returncode == 0, grown.stderr
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["acquisition"] == "ei" and summary["iterations"] == 3
+    assert summary["experiment"]["rater_scale"] == [0.0, 10.0] and summary["experiment"]["rater_noise"] == 0.1
+    changed, _ = trainer(f"run_dir={run_dir}", "resume=true", "iterations=3", "rater_scale=[0,100]")
+    assert changed.returncode == 2
+    assert changed.stderr.strip() == (
+        f"error: {run_dir} was started with rater_scale=[0.0, 10.0]; this run has rater_scale=[0.0, 100.0]: "
+        "resume with the same rater_scale, or start a new run_dir"
+    )
+    assert json.loads((run_dir / "summary.json").read_text()) == summary
