@@ -181,10 +181,8 @@ def reward_image(world: Any, reward: torch.Tensor) -> Any:
     import matplotlib.figure
 
     values = reward.detach().cpu().double()
-    if hasattr(world, "grid"):  # objectworld: [y, x]
-        grid = world.grid(values)
-    else:  # highway: rows lane-major by speed, columns the road's cells
-        grid = values.reshape(world.length, -1).T
+    # objectworld: [y, x]; highway: rows lane-major by speed, columns the road's cells.
+    grid = world.grid(values) if hasattr(world, "grid") else values.reshape(world.length, -1).T
     fig = matplotlib.figure.Figure(figsize=(4, 4 * grid.shape[0] / max(grid.shape[1], 1) + 0.6))
     ax = fig.add_subplot()
     image = ax.imshow(grid.numpy(), origin="lower", cmap="viridis", aspect="auto")
