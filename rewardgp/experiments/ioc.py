@@ -152,20 +152,35 @@ def run_protocol(cfg: IOCExperiment, *, logger: RunLogger | None = None) -> IOCR
     task = make_task(cfg)
     restarts = cfg.trajopt_restarts
     started = time.perf_counter()
-    clean = demonstrations(task, cfg.demos, optimal=cfg.optimal, restarts=restarts, generator=generator)
+    clean = demonstrations(
+        task, cfg.demos, optimal=cfg.optimal, restarts=restarts, generator=generator, progress=cfg.progress
+    )
     demo_seconds = time.perf_counter() - started
     controls = clean.controls
     if cfg.noise > 0:
         controls = controls + cfg.noise * torch.randn(controls.shape, generator=generator, dtype=controls.dtype)
     demos = Trajectories(clean.starts, controls)
     model = make_reward(cfg, task, demos, generator)
+
+    def log_objective(evaluation: int, value: float) -> None:
+        if logger is not None:
+            logger.scalars({"fit/objective_per_evaluation": value}, evaluation)
+
     result = fit(
-        task, model, demos, scale_prior_mean=cfg.scale_prior_mean, max_iter=cfg.max_iter, progress=cfg.progress
+        task,
+        model,
+        demos,
+        scale_prior_mean=cfg.scale_prior_mean,
+        max_iter=cfg.max_iter,
+        progress=cfg.progress,
+        callback=log_objective,
     )
     test_starts = task.sample_starts(cfg.test_starts, generator=generator)
     started = time.perf_counter()
-    train = reward_loss(task, result.reward, demos.starts, restarts=restarts, generator=generator)
-    test = reward_loss(task, result.reward, test_starts, restarts=restarts, generator=generator)
+    train = reward_loss(
+        task, result.reward, demos.starts, restarts=restarts, generator=generator, progress=cfg.progress
+    )
+    test = reward_loss(task, result.reward, test_starts, restarts=restarts, generator=generator, progress=cfg.progress)
     loss_seconds = time.perf_counter() - started
 
     summary: dict[str, Any] = {
@@ -187,6 +202,7 @@ def run_protocol(cfg: IOCExperiment, *, logger: RunLogger | None = None) -> IOCR
         "demo_seconds": demo_seconds,
         "loss_seconds": loss_seconds,
         "log_likelihood": result.log_likelihood,
+        "objective": result.objective,
         "scale": result.scale,
         "theta_r": result.theta_r,
         "iterations": result.iterations,

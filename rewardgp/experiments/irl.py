@@ -127,16 +127,31 @@ def run_protocol(cfg: IRLExperiment, *, logger: RunLogger | None = None) -> IRLR
     demos = sample_demonstrations(world.mdp, expert, num_trajectories=cfg.demos, horizon=length, generator=generator)
     start = time.perf_counter()
     if cfg.method == "maxent":
-        result = maxent_irl(world.mdp, world.features, demos)
+
+        def log_objective(evaluation: int, value: float) -> None:
+            if logger is not None:
+                logger.scalars({"maxent/objective_per_evaluation": value}, evaluation)
+
+        result = maxent_irl(world.mdp, world.features, demos, progress=cfg.progress, callback=log_objective)
         objective = [-v for v in result.optimization.values]
     else:
 
         def callback(stage: str, index: int, value: float) -> None:
             if logger is not None and stage == "start":
                 logger.scalars({"gpirl/log_posterior_per_start": value}, index)
+            if logger is not None and stage == "evaluation":
+                logger.scalars({"gpirl/objective_per_evaluation": value}, index)
 
         config = GPIRLConfig(inducing_count=cfg.inducing, initial_rewards=cfg.restarts)
-        result = gpirl(world.mdp, world.features, demos, config=config, generator=generator, callback=callback)
+        result = gpirl(
+            world.mdp,
+            world.features,
+            demos,
+            config=config,
+            generator=generator,
+            callback=callback,
+            progress=cfg.progress,
+        )
         objective = [-v for v in result.optimization.values]
         if logger is not None:
             for index, value in enumerate(result.start_values):

@@ -27,7 +27,17 @@ def test_trainer_writes_summary_figure_and_events(tmp_path):
         assert key in saved
     assert saved["reward_loss_test"] == pytest.approx(summary["reward_loss_test"])
     assert (tmp_path / "run" / "reward.png").stat().st_size > 0
-    assert any((tmp_path / "run" / "tb").iterdir())
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    tags = set()
+    for events in (tmp_path / "run" / "tb").rglob("events.out.tfevents*"):
+        accumulator = EventAccumulator(str(events))
+        accumulator.Reload()
+        tags |= set(accumulator.Tags()["scalars"])
+        if "fit/objective_per_evaluation" in accumulator.Tags()["scalars"]:
+            values = [e.value for e in accumulator.Scalars("fit/objective_per_evaluation")]
+    assert {"fit/objective_per_evaluation", "reward_loss/test"} <= tags
+    assert len(values) > 3 and values[-1] == pytest.approx(summary["objective"], rel=1e-5)
 
 
 def test_config_rejects_unknown_choices():
