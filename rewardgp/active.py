@@ -25,15 +25,15 @@ import torch
 from botorch.acquisition import AcquisitionFunction
 from torch import Tensor
 
-from rewardgp._registry import Registry
 from rewardgp._seeds import eval_contexts_stream, eval_noise_stream
 from rewardgp.acquisition import (
+    Acquisition,
     AcquisitionFactory,
-    ExpectedPolicyDivergence,
-    GPHedge,
+    FactoryAcquisition,
     OutcomeLibrary,
-    acquisition_factory,
+    RandomScores,
     incumbent,
+    make_acquisition,
     select_query,
 )
 from rewardgp.models import RewardGP
@@ -47,8 +47,6 @@ from rewardgp.tasks.base import EpisodicTask, Rollouts
 #: ``oracle`` updates on the true reward. Modes are not acquisition functions.
 MODES = ("active", "random", "all", "oracle")
 CANDIDATE_CHOICES = ("all", "current")
-#: The stateful acquisition functions the loop builds itself (they need the loop's context).
-LOOP_ACQUISITIONS = ("hedge", "epd")
 
 
 @dataclass(frozen=True)
@@ -209,8 +207,6 @@ class ActiveRewardLearner:
     ) -> None:
         if reward_model is not None:
             _check_reward_model(reward_model, task)
-        if acquisition_factory is None and config.mode == "active" and config.acquisition not in LOOP_ACQUISITIONS:
-            acquisition_factory = resolve_acquisition(config.acquisition, beta=config.ucb_beta)
         self.acquisition_factory = acquisition_factory
         self.model_factory = model_factory
         self.task = task
@@ -231,8 +227,13 @@ class ActiveRewardLearner:
         self.rollouts: Rollouts | None = None
         self.model: RewardGP | None = reward_model
         self.reward_model = reward_model
-        hedge = config.mode == "active" and config.acquisition == "hedge"
-        self.hedge = GPHedge(eta=config.hedge_eta, generator=self.generator) if hedge else None
+        self.acquisition: Acquisition | None = None
+        if acquisition_factory is not None:
+            self.acquisition = FactoryAcquisition(acquisition_factory)
+        elif config.mode == "active":
+            self.acquisition = make_acquisition(
+                config.acquisition, beta=config.ucb_beta, eta=config.hedge_eta, generator=self.generator
+            )
         self.ratings: list[Rating] = []
         self.skipped: set[int] = set()
         self.batches: list[tuple[LinearGaussianPolicy, Tensor]] = []  # (policy that drew, library indices)
@@ -326,16 +327,14 @@ class ActiveRewardLearner:
     def _acquisition(self, candidates: Tensor, weights_fn: Any) -> AcquisitionFunction:
         model = self.model
         if self.config.mode == "random":
-            return _RandomScores(model, self.generator)
-        if self.hedge is not None:
-            return self.hedge.choose(
-                model, self.library.outcomes[candidates], incumbent(model, self._training_data()[0])
-            )
-        if self.acquisition_factory is None:  # expected policy divergence: the loop's own
-            return ExpectedPolicyDivergence(
-                model, outcomes=self.library.outcomes[self._batch_indices()], weights_fn=weights_fn
-            )
-        return self.acquisition_factory(model, incumbent(model, self._training_data()[0]))
+            return RandomScores(model, generator=self.generator)
+        return self.acquisition(
+            model,
+            incumbent(model, self._training_data()[0]),
+            candidates=self.library.outcomes[candidates],
+            batch=self.library.outcomes[self._batch_indices()],
+            weights_fn=weights_fn,
+        )
 
     def _candidates(self) -> Tensor:
         mask = torch.ones(len(self.library), dtype=torch.bool)
@@ -374,8 +373,8 @@ class ActiveRewardLearner:
             new += self._ask(torch.tensor([selection.query.index]), kind="query", selection=selection)
             asked += 1
             self._refit()
-            if self.hedge is not None:
-                self.hedge.update(self.model)
+            if self.acquisition is not None:
+                self.acquisition.update(self.model)
         return asked, new, reason
 
     # ------------------------------------------------------------------ policy
@@ -478,7 +477,7 @@ class ActiveRewardLearner:
             "library": self.library.state_dict(),
             "rollouts": None if self.rollouts is None else self.rollouts.state_dict(),
             "model": None if self.model is None else self.model.state_dict(),
-            "hedge": None if self.hedge is None else self.hedge.state_dict(),
+            "acquisition": None if self.acquisition is None else self.acquisition.state_dict(),
             "ratings": [asdict(r) for r in self.ratings],
             "skipped": sorted(self.skipped),
             "batches": [((b.weights, b.covariance), i) for b, i in self.batches],
@@ -507,8 +506,8 @@ class ActiveRewardLearner:
             self.model = self._new_model(*self._training_data())
             self.model.load_state_dict(state["model"])
             self.model.eval()
-        if self.hedge is not None and state["hedge"] is not None:
-            self.hedge.load_state_dict(state["hedge"])
+        if self.acquisition is not None and state["acquisition"] is not None:
+            self.acquisition.load_state_dict(state["acquisition"])
         self.ratings = [Rating(**r) for r in state["ratings"]]
         self.skipped = set(state["skipped"])
         self.batches = [(LinearGaussianPolicy(*p), i) for p, i in state["batches"]]
@@ -516,14 +515,6 @@ class ActiveRewardLearner:
             self.rater.load_state_dict(state["rater"])
         if self.store is not None:
             self.store.verify_library(self.library, iteration=self.iteration)
-
-
-def resolve_acquisition(name: str, *, beta: float = 2.0) -> AcquisitionFactory:
-    """The factory ``(model, best_f) -> AcquisitionFunction`` for an acquisition function's name
-    (BoTorch's analytic ones) or the import path ``module:attribute`` of your own factory."""
-    if ":" in name:
-        return Registry[AcquisitionFactory]("acquisition").get(name)
-    return acquisition_factory(name, beta=beta)
 
 
 def _check_reward_model(model: Any, task: EpisodicTask) -> None:
@@ -543,14 +534,3 @@ def _hyperparameter_log(model: RewardGP) -> dict[str, float]:
     except (TypeError, RuntimeError):
         return {"noise_std": float(model.noise_std)}
     return {"signal_std": h.signal_std, "noise_std": h.noise_std, "lengthscale_mean": float(h.lengthscale.mean())}
-
-
-class _RandomScores(AcquisitionFunction):
-    """The ``random`` baseline: i.i.d. uniform scores, so the nominee is a random candidate."""
-
-    def __init__(self, model: Any, generator: torch.Generator) -> None:
-        super().__init__(model)
-        self._generator = generator
-
-    def forward(self, X: Tensor) -> Tensor:
-        return torch.rand(X.shape[0], generator=self._generator, dtype=X.dtype).to(X.device)

@@ -62,7 +62,7 @@ def _choices() -> dict[str, Any]:
         "mode": MODES,
         "task": (*TASKS.names(), "module:attribute"),
         "rater": (*RATERS.names(), "module:attribute"),
-        "acquisition": (*ACQUISITIONS, "hedge", "epd", "module:attribute"),
+        "acquisition": (*ACQUISITIONS, "module:attribute"),
         "model": (*MODELS.names(), "module:attribute"),
         "candidates": ("current", "all"),
         "covariance": ("diagonal", "full"),

@@ -106,10 +106,10 @@ class ActiveExperiment(ActiveConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if self.mode == "active" and self.acquisition not in ("hedge", "epd"):
-            from rewardgp.active import resolve_acquisition
+        if self.mode == "active":
+            from rewardgp.acquisition import make_acquisition
 
-            resolve_acquisition(self.acquisition, beta=self.ucb_beta)
+            make_acquisition(self.acquisition, beta=self.ucb_beta, eta=self.hedge_eta)
         TASKS.check(self.task)
         RATERS.check(self.rater)
         from rewardgp.models.registry import MODELS
@@ -395,8 +395,9 @@ def run(
         task: A task object to use instead of building ``config.task`` (``config.task`` is then
             only its label).
         rater: Likewise, a rater object instead of ``config.rater``.
-        acquisition_factory: Your own acquisition ``(model, best_f) -> AcquisitionFunction``
-            (``config.acquisition`` is then only its label).
+        acquisition_factory: Your own acquisition ``(model, best_f) -> AcquisitionFunction``,
+            used instead of ``config.acquisition``, which is then only recorded (to name it in
+            the summary, register it: ``ACQUISITIONS.register("mine")`` in :mod:`rewardgp.acquisition`).
         model_factory: Your own reward model ``(outcomes, ratings) -> RewardGP`` (unfitted);
             ``None``: ``config.model``. A resumed run rebuilds its model through it.
         store: The rating store (default: ``run_dir/ratings.sqlite``, opened and closed here).
