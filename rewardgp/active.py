@@ -252,7 +252,7 @@ class ActiveRewardLearner:
         if self.store is None:
             values = torch.as_tensor(self.rater.rate(rollouts), dtype=self.library.dtype).reshape(-1)
         else:
-            nominated = selection.query if selection is not None else None
+            nominated = selection.nominee if selection is not None else None
             values = asker.ask(
                 self.store,
                 self.rater,
@@ -268,7 +268,7 @@ class ActiveRewardLearner:
         given = 0
         for j, index in enumerate(indices.tolist()):
             value = float(values[j])
-            q = selection.query if selection is not None else None
+            q = selection.nominee if selection is not None else None
             self.ratings.append(
                 Rating(
                     iteration=self.iteration,
@@ -367,10 +367,10 @@ class ActiveRewardLearner:
             selection = select_query(
                 self.model, self.library, acquisition, threshold=cfg.threshold, candidates=candidates, top_k=cfg.top_k
             )
-            if selection.query is None:
+            if selection.nominee is None:
                 reason = selection.reason
                 break
-            new += self._ask(torch.tensor([selection.query.index]), kind="query", selection=selection)
+            new += self._ask(torch.tensor([selection.nominee.index]), kind="query", selection=selection)
             asked += 1
             self._refit()
             if self.acquisition is not None:

@@ -14,7 +14,7 @@ from rewardgp.acquisition.functions import (
 from rewardgp.acquisition.hedge import GPHedge
 from rewardgp.acquisition.library import OutcomeLibrary
 from rewardgp.acquisition.registry import ACQUISITIONS, AcquisitionBuilder, AcquisitionOptions, make_acquisition
-from rewardgp.acquisition.selection import Query, Selection, select_query
+from rewardgp.acquisition.selection import Nominee, Selection, select_query
 
 __all__ = [
     "ACQUISITIONS",
@@ -26,8 +26,8 @@ __all__ = [
     "ExpectedPolicyDivergence",
     "FactoryAcquisition",
     "GPHedge",
+    "Nominee",
     "OutcomeLibrary",
-    "Query",
     "RandomScores",
     "Selection",
     "WeightsFn",

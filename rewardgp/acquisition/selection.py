@@ -33,8 +33,11 @@ class RatingModel(Protocol):
 
 
 @dataclass(frozen=True)
-class Query:
-    """A question to the rater about one observed outcome.
+class Nominee:
+    """The observed outcome the selection puts forward to ask about, before anything is asked.
+
+    ``o+`` itself, or with ``top_k > 1`` the best of the ``k`` that passes the lambda rule. The
+    question put to the rater about it is a :class:`rewardgp.raters.Query`.
 
     Attributes:
         index: The outcome's index in the library.
@@ -65,15 +68,15 @@ class Selection:
     """The outcome of one selection step.
 
     Attributes:
-        query: The question to ask, or ``None`` when the rule says stop.
-        nominee: Library index of the acquisition's argmax ``o+`` (``None`` if there were
+        nominee: The outcome to ask about, or ``None`` when the rule says stop.
+        argmax: Library index of the acquisition's argmax ``o+`` (``None`` if there were
             no candidates), asked about or not.
         reason: ``"query"``, ``"rated"`` (``o+`` already rated), ``"certain"``
             (``sigma/sigma_n <= lambda``) or ``"no candidates"``.
     """
 
-    query: Query | None
-    nominee: int | None
+    nominee: Nominee | None
+    argmax: int | None
     reason: str
 
 
@@ -108,7 +111,7 @@ def select_query(
         raise ValueError(f"top_k must be >= 1; got {top_k}")
     index = _candidate_indices(library, candidates)
     if index.numel() == 0:
-        return Selection(query=None, nominee=None, reason="no candidates")
+        return Selection(nominee=None, argmax=None, reason="no candidates")
     values = evaluate_on(acquisition, library.outcomes[index])
     order = torch.argsort(values, descending=True, stable=True)[:top_k]
     ranked = index[order]
@@ -119,7 +122,7 @@ def select_query(
         if bool(rated[j]) or float(std[j]) / noise <= threshold:
             continue
         i = int(ranked[j])
-        query = Query(
+        nominee = Nominee(
             index=i,
             rollout_id=int(library.rollout_ids[i]),
             iteration=int(library.iterations[i]),
@@ -128,9 +131,9 @@ def select_query(
             std=float(std[j]),
             noise_std=noise,
         )
-        return Selection(query=query, nominee=int(ranked[0]), reason="query")
+        return Selection(nominee=nominee, argmax=int(ranked[0]), reason="query")
     # The reason speaks of o+ itself, the argmax.
-    return Selection(query=None, nominee=int(ranked[0]), reason="rated" if bool(rated[0]) else "certain")
+    return Selection(nominee=None, argmax=int(ranked[0]), reason="rated" if bool(rated[0]) else "certain")
 
 
 def _candidate_indices(library: OutcomeLibrary, candidates: Tensor | None) -> Tensor:

@@ -63,7 +63,7 @@ def test_the_parser_reads_google_style():
 
 def test_there_are_classes_to_check():
     names = {c.__name__ for c in CLASSES}
-    assert {"ExpectedPolicyDivergence", "GPHedge", "OutcomeLibrary", "RandomScores", "Query"} <= names
+    assert {"ExpectedPolicyDivergence", "GPHedge", "OutcomeLibrary", "RandomScores", "Nominee"} <= names
 
 
 @pytest.mark.parametrize("cls", CLASSES, ids=[c.__name__ for c in CLASSES])

@@ -86,9 +86,9 @@ def test_any_botorch_acquisition_function_plugs_in(generator):
     model = RewardGP(*library.rated_data()).fit()
     selection = select_query(model, library, MostUncertain(model), threshold=0.0)
     _, std = model.predict(x)
-    assert selection.query is not None
-    assert selection.query.index == int(torch.argmax(std))
-    assert not bool(library.rated[selection.query.index])
+    assert selection.nominee is not None
+    assert selection.nominee.index == int(torch.argmax(std))
+    assert not bool(library.rated[selection.nominee.index])
 
 
 def test_random_scores_are_uniform_and_reproducible():

@@ -72,15 +72,15 @@ def test_selection_is_table_one_by_hand():
             ratios = (std / noise).sort().values
             middle = float(ratios[6:8].mean())  # between two outcomes' ratios, at neither
             for top_k, threshold in ((1, 0.0), (3, 0.0), (15, 0.0), (1, middle), (3, middle)):
-                index, reason, nominee = expected(values, std, noise, library.rated, threshold=threshold, top_k=top_k)
+                index, reason, argmax = expected(values, std, noise, library.rated, threshold=threshold, top_k=top_k)
                 selection = select_query(model, library, acq, threshold=threshold, top_k=top_k)
-                assert (selection.reason, selection.nominee) == (reason, nominee), (trial, name, top_k, threshold)
+                assert (selection.reason, selection.argmax) == (reason, argmax), (trial, name, top_k, threshold)
                 if index is None:
-                    assert selection.query is None
+                    assert selection.nominee is None
                 else:
-                    assert selection.query.index == index and not bool(library.rated[index])
+                    assert selection.nominee.index == index and not bool(library.rated[index])
                     value = float(values[index]) if name == "ucb" else math.exp(float(values[index]))
-                    assert selection.query.acquisition_value == pytest.approx(value, rel=1e-8)
+                    assert selection.nominee.acquisition_value == pytest.approx(value, rel=1e-8)
                 reasons.append(reason)
     assert {"query", "rated", "certain"} <= set(reasons)  # every branch was taken
 
@@ -102,11 +102,11 @@ def test_a_clearly_uncertain_candidate_is_asked_about():
     assert int(values.argmax()) == 7 and float(std[7]) / noise > 2.0  # the case is as built
     acq = acquisition_factory("ucb")(model, incumbent(model, library.rated_data()[0]))
     asked = select_query(model, library, acq, threshold=2.0)
-    assert asked.reason == "query" and asked.query.index == 7 and asked.nominee == 7
-    assert asked.query.std == pytest.approx(float(std[7]), rel=1e-8)
-    assert asked.query.ratio == pytest.approx(float(std[7]) / noise, rel=1e-8)
+    assert asked.reason == "query" and asked.nominee.index == 7 and asked.argmax == 7
+    assert asked.nominee.std == pytest.approx(float(std[7]), rel=1e-8)
+    assert asked.nominee.ratio == pytest.approx(float(std[7]) / noise, rel=1e-8)
     silent = select_query(model, library, acq, threshold=float(std[7]) / noise + 1.0)
-    assert silent.query is None and silent.reason == "certain" and silent.nominee == 7
+    assert silent.nominee is None and silent.reason == "certain" and silent.argmax == 7
 
 
 def test_the_lambda_rule(generator):
@@ -118,11 +118,11 @@ def test_the_lambda_rule(generator):
     _, std = model.predict(library.outcomes[10:11])
     ratio = float(std) / float(model.noise_std)
     asked = select_query(model, library, acq, threshold=ratio * 0.99)
-    assert asked.query is not None and asked.query.index == 10 and asked.reason == "query"
-    assert asked.query.ratio == pytest.approx(ratio)
-    assert asked.query.rollout_id == 10 and asked.query.iteration == 0
+    assert asked.nominee is not None and asked.nominee.index == 10 and asked.reason == "query"
+    assert asked.nominee.ratio == pytest.approx(ratio)
+    assert asked.nominee.rollout_id == 10 and asked.nominee.iteration == 0
     silent = select_query(model, library, acq, threshold=ratio * 1.01)
-    assert silent.query is None and silent.reason == "certain" and silent.nominee == 10
+    assert silent.nominee is None and silent.reason == "certain" and silent.argmax == 10
 
 
 def test_a_rated_argmax_stops_asking_unless_top_k(generator):
@@ -132,9 +132,9 @@ def test_a_rated_argmax_stops_asking_unless_top_k(generator):
     values[round(float(library.outcomes[12, 0]), 6)] = 1.0  # unrated, second best
     acq = Fixed(model, values)
     stop = select_query(model, library, acq, threshold=0.0)
-    assert stop.query is None and stop.reason == "rated" and stop.nominee == 2
+    assert stop.nominee is None and stop.reason == "rated" and stop.argmax == 2
     go = select_query(model, library, acq, threshold=0.0, top_k=2)
-    assert go.query is not None and go.query.index == 12 and go.nominee == 2
+    assert go.nominee is not None and go.nominee.index == 12 and go.argmax == 2
 
 
 def test_candidates_restrict_the_choice(generator):
@@ -143,11 +143,11 @@ def test_candidates_restrict_the_choice(generator):
     mask = torch.zeros(len(library), dtype=torch.bool)
     mask[15:] = True
     selection = select_query(model, library, acq, threshold=0.0, candidates=mask)
-    assert selection.query is not None and selection.query.index >= 15
+    assert selection.nominee is not None and selection.nominee.index >= 15
     same = select_query(model, library, acq, threshold=0.0, candidates=torch.arange(15, 20))
-    assert same.query.index == selection.query.index
+    assert same.nominee.index == selection.nominee.index
     empty = select_query(model, library, acq, threshold=0.0, candidates=torch.zeros(20, dtype=torch.bool))
-    assert empty.query is None and empty.reason == "no candidates"
+    assert empty.nominee is None and empty.reason == "no candidates"
 
 
 def test_bad_selection_arguments(generator):
