@@ -125,3 +125,26 @@ def test_a_second_process_on_a_live_run_directory_is_refused(tmp_path):
     assert not (tmp_path / "checkpoint.pt").exists()
     with RunDirectory(tmp_path):  # released: the next one gets it
         pass
+
+
+class _Planted:
+    """A pickle that would create a file when loaded."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+def test_a_planted_checkpoint_is_refused_on_resume_and_never_runs(tmp_path):
+    from rewardgp.logging.run import CheckpointError
+
+    task = ToyTask()
+    config = replace(BASE, iterations=1, run_dir=str(tmp_path / "run"))
+    run(config, task=task, rater=NoisyRater(task))
+    marker = tmp_path / "pwned"
+    torch.save({"learner": _Planted(marker)}, tmp_path / "run" / "checkpoint.pt")
+    with pytest.raises(CheckpointError, match="would run code"):
+        run(replace(config, resume=True, iterations=2), task=task, rater=NoisyRater(task))
+    assert not marker.exists()
