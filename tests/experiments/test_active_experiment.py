@@ -148,3 +148,45 @@ def test_a_planted_checkpoint_is_refused_on_resume_and_never_runs(tmp_path):
     with pytest.raises(CheckpointError, match="would run code"):
         run(replace(config, resume=True, iterations=2), task=task, rater=NoisyRater(task))
     assert not marker.exists()
+
+
+def _events(run_dir):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    accumulators = []
+    for events in sorted(run_dir.rglob("events.out.tfevents*")):
+        accumulator = EventAccumulator(str(events))
+        accumulator.Reload()
+        accumulators.append(accumulator)
+    return accumulators
+
+
+def test_tensorboard_has_every_key_in_hparams_and_each_question(tmp_path):
+    from dataclasses import fields
+
+    from tensorboard.plugins.hparams import plugin_data_pb2
+
+    task = ToyTask()
+    config = replace(BASE, iterations=3, rater_noise=0.2, rater_scale=[0.0, 10.0], run_dir=str(tmp_path))
+    result = run(config, task=task, rater=NoisyRater(task))
+    hparams, scalars = set(), {}
+    for accumulator in _events(tmp_path / "tb"):
+        for tag in accumulator.Tags()["scalars"]:
+            scalars[tag] = [(e.step, e.value) for e in accumulator.Scalars(tag)]
+        try:
+            content = accumulator.PluginTagToContent("hparams")
+        except KeyError:  # an event file without hparams
+            content = {}
+        for blob in content.values():
+            data = plugin_data_pb2.HParamsPluginData.FromString(blob)
+            hparams |= set(data.session_start_info.hparams)
+    swept = {f.name for f in fields(ActiveExperiment)} - {"run_dir", "resume", "progress", "threads"}
+    assert swept <= hparams, swept - hparams
+    # One point per question: what the lambda rule decided on, the rating and the outcome.
+    ratios = scalars["question/sigma_over_noise"]
+    queries = [r for r in result.learner.ratings if r.kind == "query"]
+    assert sorted(v for _, v in ratios) == pytest.approx(sorted(r.ratio for r in queries))
+    assert [s for s, _ in scalars["question/rating"]] == list(range(1, result.learner.num_queries + 1))
+    assert {f"question/outcome/o{i}" for i in range(3)} <= set(scalars)
+    assert scalars["return/true_vs_ratings"][-1] == (result.summary.queries, pytest.approx(result.summary.true_return))
+    assert "gp/log_marginal_likelihood" in scalars
