@@ -39,7 +39,7 @@ from typing import Any
 #: Hydra settings every trainer uses, unless given on the command line.
 HYDRA_DEFAULTS = (
     "hydra.run.dir=${run_dir}",
-    "hydra.sweep.dir=runs/sweeps/${hydra.job.name}/${now:%Y-%m-%d_%H-%M-%S}",
+    "hydra.sweep.dir=runs/sweeps/TRAINER/${now:%Y-%m-%d_%H-%M-%S}",
     "hydra.sweep.subdir=${hydra.job.num}",
     "hydra.job.chdir=False",
     "hydra/job_logging=disabled",
@@ -294,7 +294,8 @@ def hydra_main(
         node[key] = value
     ConfigStore.instance().store(name=name, node=node)
     given = {a.split("=", 1)[0] for a in argv if "=" in a}
-    sys.argv[1:] = argv + [d for d in HYDRA_DEFAULTS if d.split("=", 1)[0] not in given]
+    hydra_defaults = [d.replace("TRAINER", name) for d in HYDRA_DEFAULTS]
+    sys.argv[1:] = argv + [d for d in hydra_defaults if d.split("=", 1)[0] not in given]
 
     @hydra.main(version_base=None, config_name=name)
     def _main(cfg: DictConfig) -> Any:
