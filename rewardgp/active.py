@@ -30,6 +30,7 @@ from rewardgp.acquisition import (
     Acquisition,
     AcquisitionFactory,
     FactoryAcquisition,
+    Nominee,
     OutcomeLibrary,
     RandomScores,
     incumbent,
@@ -39,6 +40,7 @@ from rewardgp.acquisition import (
 from rewardgp.models import RewardGP
 from rewardgp.policy import EpisodicREPS, LinearGaussianPolicy, mixture_log_importance, reps_weights_batch
 from rewardgp.raters import asker
+from rewardgp.raters.feedback import Rating
 from rewardgp.raters.store import RatingStore
 from rewardgp.tasks.base import EpisodicTask, Rollouts
 
@@ -121,27 +123,6 @@ class ActiveConfig:
             raise ValueError(f"initial_ratings must be >= 2 (a GP needs two ratings); got {self.initial_ratings}")
         if self.max_queries_per_iteration < 0:
             raise ValueError(f"max_queries_per_iteration must be >= 0; got {self.max_queries_per_iteration}")
-
-
-@dataclass(frozen=True)
-class Rating:
-    """One answer of the rater.
-
-    Attributes:
-        iteration: The iteration in which it was asked.
-        rollout_id: The rated rollout.
-        value: The rating (``nan`` if the rater skipped it).
-        acquisition_value: u(o+) when it was nominated (``nan`` for initial and ``all`` ratings).
-        ratio: sigma(o+)/sigma_n when it was asked (``nan`` likewise).
-        kind: ``"initial"``, ``"query"`` or ``"all"``.
-    """
-
-    iteration: int
-    rollout_id: int
-    value: float
-    acquisition_value: float = math.nan
-    ratio: float = math.nan
-    kind: str = "query"
 
 
 @dataclass
@@ -246,45 +227,71 @@ class ActiveRewardLearner:
         """Questions asked so far (skipped ones included)."""
         return len(self.ratings)
 
-    def _ask(self, indices: Tensor, *, kind: str, selection: Any = None) -> int:
-        """Ask the rater about library entries; every answer is recorded before use."""
-        rollouts = self.rollouts[self.library.rollout_ids[indices]]
+    def _ask(self, indices: Tensor, *, kind: str, nominee: Nominee | None = None) -> int:
+        """Ask the rater about library entries; every answer is recorded before use.
+
+        With a store the learner keeps the answers as the store committed them; without one it
+        records them itself (:meth:`_unstored_rating`).
+        """
+        rollout_ids = self.library.rollout_ids[indices]
+        rollouts = self.rollouts[rollout_ids]
+        acquisition_value = nominee.acquisition_value if nominee is not None else math.nan
+        ratio = nominee.ratio if nominee is not None else math.nan
         if self.store is None:
             values = torch.as_tensor(self.rater.rate(rollouts), dtype=self.library.dtype).reshape(-1)
+            if values.shape[0] != indices.numel():
+                raise ValueError(f"the rater returned {values.shape[0]} ratings for {indices.numel()} rollouts")
+            ratings = [
+                self._unstored_rating(
+                    index,
+                    iteration=self.iteration,
+                    kind=kind,
+                    value=float(values[j]),
+                    acquisition_value=acquisition_value,
+                    ratio=ratio,
+                )
+                for j, index in enumerate(indices.tolist())
+            ]
         else:
-            nominated = selection.nominee if selection is not None else None
-            values = asker.ask(
+            ratings = asker.ask_ratings(
                 self.store,
                 self.rater,
                 rollouts,
-                rollout_ids=self.library.rollout_ids[indices],
+                rollout_ids=rollout_ids,
                 iteration=self.iteration,
                 kind=kind,
-                acquisition_value=nominated.acquisition_value if nominated is not None else math.nan,
-                ratio=nominated.ratio if nominated is not None else math.nan,
-            ).to(self.library.dtype)
-        if values.shape[0] != indices.numel():
-            raise ValueError(f"the rater returned {values.shape[0]} ratings for {indices.numel()} rollouts")
+                acquisition_value=acquisition_value,
+                ratio=ratio,
+            )
+            values = torch.tensor([r.value for r in ratings], dtype=torch.float64).to(self.library.dtype)
         given = 0
         for j, index in enumerate(indices.tolist()):
+            self.ratings.append(ratings[j])
             value = float(values[j])
-            q = selection.nominee if selection is not None else None
-            self.ratings.append(
-                Rating(
-                    iteration=self.iteration,
-                    rollout_id=int(self.library.rollout_ids[index]),
-                    value=value,
-                    acquisition_value=q.acquisition_value if q is not None else math.nan,
-                    ratio=q.ratio if q is not None else math.nan,
-                    kind=kind,
-                )
-            )
             if math.isnan(value):
                 self.skipped.add(index)
             else:
                 self.library.rate(index, value)
                 given += 1
         return given
+
+    def _unstored_rating(
+        self, index: int, *, iteration: int, kind: str, value: float, acquisition_value: float, ratio: float
+    ) -> Rating:
+        """The rating of library entry ``index`` where no store records it: no question id and no
+        time, so that the same seed gives the same ratings (and checkpoints)."""
+        return Rating(
+            query_id=None,
+            rollout_id=int(self.library.rollout_ids[index]),
+            iteration=iteration,
+            kind=kind,
+            value=value,
+            rater=asker.rater_name(self.rater),
+            time=math.nan,
+            outcome=tuple(self.library.outcomes[index].tolist()),
+            acquisition_value=acquisition_value,
+            ratio=ratio,
+        )
 
     def _training_data(self) -> tuple[Tensor, Tensor]:
         """The rated outcomes and ratings a refit uses: a transferred model's first, then this run's."""
@@ -370,7 +377,7 @@ class ActiveRewardLearner:
             if selection.nominee is None:
                 reason = selection.reason
                 break
-            new += self._ask(torch.tensor([selection.nominee.index]), kind="query", selection=selection)
+            new += self._ask(torch.tensor([selection.nominee.index]), kind="query", nominee=selection.nominee)
             asked += 1
             self._refit()
             if self.acquisition is not None:
@@ -478,7 +485,7 @@ class ActiveRewardLearner:
             "rollouts": None if self.rollouts is None else self.rollouts.state_dict(),
             "model": None if self.model is None else self.model.state_dict(),
             "acquisition": None if self.acquisition is None else self.acquisition.state_dict(),
-            "ratings": [asdict(r) for r in self.ratings],
+            "ratings": [r.state_dict() for r in self.ratings],
             "skipped": sorted(self.skipped),
             "batches": [((b.weights, b.covariance), i) for b, i in self.batches],
             "rater": self.rater.state_dict() if hasattr(self.rater, "state_dict") else None,
@@ -508,13 +515,37 @@ class ActiveRewardLearner:
             self.model.eval()
         if self.acquisition is not None and state["acquisition"] is not None:
             self.acquisition.load_state_dict(state["acquisition"])
-        self.ratings = [Rating(**r) for r in state["ratings"]]
         self.skipped = set(state["skipped"])
         self.batches = [(LinearGaussianPolicy(*p), i) for p, i in state["batches"]]
         if state.get("rater") is not None and hasattr(self.rater, "load_state_dict"):
             self.rater.load_state_dict(state["rater"])
         if self.store is not None:
             self.store.verify_library(self.library, iteration=self.iteration)
+        self.ratings = self._ratings_from_checkpoint(state["ratings"])
+
+    def _ratings_from_checkpoint(self, entries: list[dict[str, Any]]) -> list[Rating]:
+        """The ratings a checkpoint holds (:meth:`Rating.state_dict`).
+
+        A checkpoint written before a rating carried its question, rater and outcome has only
+        ``iteration, rollout_id, value, acquisition_value, ratio, kind``: each is completed from
+        the store's record of that answer, or without a store from the library's outcome and the
+        rater's name.
+        """
+        if all("outcome" in entry for entry in entries):
+            return [Rating.from_state_dict(entry) for entry in entries]
+        stored = {} if self.store is None else {r.rollout_id: r for r in self.store.ratings()}
+        return [
+            stored.get(int(entry["rollout_id"]))
+            or self._unstored_rating(
+                self.library.index_of(entry["rollout_id"]),
+                iteration=int(entry["iteration"]),
+                kind=entry["kind"],
+                value=float(entry["value"]),
+                acquisition_value=float(entry["acquisition_value"]),
+                ratio=float(entry["ratio"]),
+            )
+            for entry in entries
+        ]
 
 
 def _check_reward_model(model: Any, task: EpisodicTask) -> None:

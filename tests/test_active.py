@@ -1,4 +1,5 @@
 import json
+import math
 
 import pytest
 import torch
@@ -144,6 +145,39 @@ def test_a_resumed_run_equals_an_uninterrupted_one(tmp_path):
     resumed = json.loads((tmp_path / "stopped" / "summary.json").read_text())
     assert straight == resumed
     assert (tmp_path / "straight" / "history.json").read_text() == (tmp_path / "stopped" / "history.json").read_text()
+
+
+def test_without_a_store_each_rating_is_recorded_with_what_it_answered():
+    task = ToyTask()
+    a, b = (ActiveRewardLearner(task, NoisyRater(task), config(), seed=3) for _ in range(2))
+    for _ in range(3):
+        a.step()
+        b.step()
+    assert repr(a.ratings) == repr(b.ratings)  # the same seed, the same ratings: no times
+    for r in a.ratings:
+        index = a.library.index_of(r.rollout_id)
+        assert r.query_id is None and math.isnan(r.time) and r.rater == "NoisyRater"
+        assert r.outcome == tuple(a.library.outcomes[index].tolist()) and r.value == float(a.library.ratings[index])
+    asked = [r for r in a.ratings if r.kind == "query"]
+    assert asked and all(r.ratio > 1.0 and math.isfinite(r.acquisition_value) for r in asked)  # lambda = 1
+
+
+OLD_RATING_KEYS = ("iteration", "rollout_id", "value", "acquisition_value", "ratio", "kind")
+
+
+def test_a_checkpoint_written_before_ratings_carried_their_question_is_read():
+    task = ToyTask()
+    learner = ActiveRewardLearner(task, NoisyRater(task), config(), seed=3)
+    learner.step()
+    learner.step()
+    state = learner.state_dict()
+    old = {**state, "ratings": [{key: r[key] for key in OLD_RATING_KEYS} for r in state["ratings"]]}
+    resumed = ActiveRewardLearner(task, NoisyRater(task, seed=9), config(), seed=3)
+    resumed.load_state_dict(old)
+    assert repr(resumed.ratings) == repr(learner.ratings)
+    learner.step()
+    resumed.step()
+    assert repr(resumed.ratings) == repr(learner.ratings)
 
 
 def test_resume_without_a_checkpoint_starts_afresh(tmp_path):

@@ -8,6 +8,7 @@ interrupted iteration) is answered from the store instead of being asked again.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 
@@ -15,8 +16,9 @@ import torch
 from torch import Tensor
 
 from rewardgp.raters.base import Rater
-from rewardgp.raters.human import HumanRater, Question
-from rewardgp.raters.store import RatingStore, StoredQuery, StoreMismatchError
+from rewardgp.raters.feedback import Query, Rating
+from rewardgp.raters.human import HumanRater
+from rewardgp.raters.store import RatingStore, StoreMismatchError
 from rewardgp.tasks.base import Rollouts
 
 
@@ -36,6 +38,31 @@ def ask(
     acquisition_value: float = math.nan,
     ratio: float = math.nan,
 ) -> Tensor:
+    """The values of :func:`ask_ratings`: ``n`` ratings as committed (float64, ``nan`` = skipped)."""
+    ratings = ask_ratings(
+        store,
+        rater,
+        rollouts,
+        rollout_ids=rollout_ids,
+        iteration=iteration,
+        kind=kind,
+        acquisition_value=acquisition_value,
+        ratio=ratio,
+    )
+    return torch.tensor([r.value for r in ratings], dtype=torch.float64)
+
+
+def ask_ratings(
+    store: RatingStore,
+    rater: Rater,
+    rollouts: Rollouts,
+    *,
+    rollout_ids: Tensor | Sequence[int],
+    iteration: int,
+    kind: str,
+    acquisition_value: float = math.nan,
+    ratio: float = math.nan,
+) -> list[Rating]:
     """Ask ``rater`` about ``rollouts`` through the store; every answer is committed first.
 
     Questions answered before (a resumed run re-executing its interrupted iteration) are
@@ -57,13 +84,13 @@ def ask(
         ratio: sigma(o+)/sigma_n of a nominated query, else ``nan``.
 
     Returns:
-        ``n`` ratings as committed (float64, ``nan`` = skipped), read back from the store.
+        The ``n`` answers as committed (``value`` ``nan`` = skipped), read back from the store.
     """
     ids = [int(i) for i in torch.as_tensor(rollout_ids).reshape(-1).tolist()]
     if len(ids) != len(rollouts):
         raise ValueError(f"rollout_ids must have length {len(rollouts)} like rollouts; got {len(ids)}")
 
-    def put(rid: int) -> StoredQuery:
+    def put(rid: int) -> Query:
         return store.open_query(rid, iteration=iteration, kind=kind, acquisition_value=acquisition_value, ratio=ratio)
 
     name = rater_name(rater)
@@ -84,16 +111,8 @@ def ask(
             if q.status != "open":
                 continue
             expected, at_most = store.expected_queries()
-            question = Question(
-                query_id=q.query_id,
-                rollout_id=q.rollout_id,
-                iteration=q.iteration,
-                kind=q.kind,
-                number=q.number,
-                expected=expected,
-                at_most=at_most,
-            )
-            value = rater.ask(rollouts[j], question, store=store)
+            shown = dataclasses.replace(q, expected=expected, at_most=at_most)
+            value = rater.ask(rollouts[j], shown, store=store)
             if store.query(q.query_id).status == "open":
                 store.answer(q.query_id, value, rater=name)
     else:
@@ -113,4 +132,4 @@ def ask(
             state = store.rater_state(questions[-1].query_id)
             if state is not None and hasattr(rater, "load_state_dict"):
                 rater.load_state_dict(state)
-    return torch.tensor([store.rating(q.query_id).value for q in questions], dtype=torch.float64)
+    return [store.rating(q.query_id) for q in questions]

@@ -8,9 +8,11 @@ written: every field against its type (without coercion), the store's rating sca
 dimension, and what the store already holds; a refusal names the line and the field.
 
 Fields (CSV columns, JSON lines keys): ``query_id, rollout_id, iteration`` (non-negative
-integers), ``kind`` (one of :data:`~rewardgp.raters.store.KINDS`), ``value`` (a finite
+integers), ``kind`` (one of :data:`~rewardgp.raters.feedback.KINDS`), ``value`` (a finite
 number; empty in CSV, ``null`` in JSON lines, when the question was skipped), ``rater`` (a
-non-empty name), ``time`` (finite Unix seconds), and the outcome: ``outcome_0 ..
+non-empty name), ``time`` (finite Unix seconds), optionally ``acquisition_value`` and
+``ratio`` (u(o+) and sigma/sigma_n when the question was nominated; empty or ``null``, or
+absent as in files of earlier versions, when it was not), and the outcome: ``outcome_0 ..
 outcome_{d-1}`` columns, or an ``outcome`` list of numbers. In CSV a number is written, and
 must be read, in plain decimal notation (``-0.25``, ``1e-05``; not ``inf``, ``nan`` or
 ``true``) and an integer as digits only; JSON values must have the JSON type (``true`` is not
@@ -35,10 +37,12 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from rewardgp.raters.store import RatingStore, StoredRating
+from rewardgp.raters.feedback import Rating
+from rewardgp.raters.store import RatingStore
 
 EXPORT_FORMATS = ("csv", "jsonl")
 FIELDS = ("query_id", "rollout_id", "iteration", "kind", "value", "rater", "time")
+NOMINATION_FIELDS = ("acquisition_value", "ratio")  # optional on import: nan when absent
 _INTEGER_FIELDS = ("query_id", "rollout_id", "iteration")
 _FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
 _TEXT_MARK = "'"
@@ -54,6 +58,15 @@ def _format_of(path: Path, format: str | None) -> str:
     return format
 
 
+def _nan_to_none(x: float) -> float | None:
+    return None if math.isnan(x) else x
+
+
+def _csv_number(x: float) -> str:
+    """A number as CSV text: empty for ``nan`` (skipped, not nominated)."""
+    return "" if math.isnan(x) else repr(x)
+
+
 def _neutralised(text: str) -> str:
     """A text cell a spreadsheet shows as text: formula-leading (or quote-leading) text behind a ``'``."""
     return _TEXT_MARK + text if text.startswith((*_FORMULA_START, _TEXT_MARK)) else text
@@ -63,8 +76,9 @@ def export_ratings(store: RatingStore, path: str | Path, *, format: str | None =
     """Write every answer in ``store`` with its outcome features to CSV or JSON lines.
 
     Columns (CSV) or keys (JSON lines): ``query_id, rollout_id, iteration, kind, value``
-    (empty / ``null`` when skipped), ``rater, time`` and the outcome, as ``outcome_0 ..
-    outcome_{d-1}`` columns or an ``outcome`` list. CSV text fields that a spreadsheet would
+    (empty / ``null`` when skipped), ``rater, time, acquisition_value, ratio`` (empty /
+    ``null`` when not nominated) and the outcome, as ``outcome_0 .. outcome_{d-1}`` columns or
+    an ``outcome`` list. CSV text fields that a spreadsheet would
     run as a formula are written behind a ``'`` (see the module's docstring).
 
     Args:
@@ -87,21 +101,22 @@ def export_ratings(store: RatingStore, path: str | Path, *, format: str | None =
                     "rollout_id": r.rollout_id,
                     "iteration": r.iteration,
                     "kind": r.kind,
-                    "value": None if math.isnan(r.value) else r.value,
+                    "value": _nan_to_none(r.value),
                     "rater": r.rater,
                     "time": r.time,
+                    **{name: _nan_to_none(getattr(r, name)) for name in NOMINATION_FIELDS},
                     "outcome": list(r.outcome),
                 }
                 f.write(json.dumps(record) + "\n")
         else:
             d = len(rows[0].outcome) if rows else 0
             writer = csv.writer(f)
-            writer.writerow([*FIELDS, *(f"outcome_{i}" for i in range(d))])
+            writer.writerow([*FIELDS, *NOMINATION_FIELDS, *(f"outcome_{i}" for i in range(d))])
             for r in rows:
-                value = "" if math.isnan(r.value) else repr(r.value)
                 writer.writerow(
-                    [r.query_id, r.rollout_id, r.iteration, _neutralised(r.kind), value]
+                    [r.query_id, r.rollout_id, r.iteration, _neutralised(r.kind), _csv_number(r.value)]
                     + [_neutralised(r.rater), repr(r.time)]
+                    + [_csv_number(getattr(r, name)) for name in NOMINATION_FIELDS]
                     + [repr(v) for v in r.outcome]
                 )
     return path
@@ -133,7 +148,7 @@ def import_ratings(store: RatingStore, path: str | Path, *, format: str | None =
     )
 
 
-def read_ratings(path: str | Path, *, format: str | None = None) -> list[StoredRating]:
+def read_ratings(path: str | Path, *, format: str | None = None) -> list[Rating]:
     """The answers in a file written by :func:`export_ratings` (CSV or JSON lines).
 
     Raises:
@@ -145,13 +160,13 @@ def read_ratings(path: str | Path, *, format: str | None = None) -> list[StoredR
     return [answer for _, answer in _read(path, _format_of(path, format))]
 
 
-def _read(path: Path, format: str) -> list[tuple[int, StoredRating]]:
+def _read(path: Path, format: str) -> list[tuple[int, Rating]]:
     """``(line, answer)`` of every record in the file, each checked on its own and against the first."""
     text = _text(path)
     raw = _jsonl_records(path, text) if format == "jsonl" else _csv_records(path, text)
     out = []
     for line, fields in raw:
-        answer = StoredRating(**fields)
+        answer = Rating(**fields)
         try:
             answer.validate()
         except ValueError as err:
@@ -211,6 +226,10 @@ def _jsonl_fields(path: Path, line: int, obj: dict[str, Any]) -> dict[str, Any]:
     fields["value"] = math.nan if value is None else _to_float(value)
     fields["rater"] = field("rater", _is_str, "text")
     fields["time"] = _to_float(field("time", _is_json_number, "a number"))
+    for name in NOMINATION_FIELDS:
+        if name in obj:
+            value = field(name, lambda v: v is None or _is_json_number(v), "a number or null (not nominated)")
+            fields[name] = math.nan if value is None else _to_float(value)
     outcome = field("outcome", lambda v: isinstance(v, list) and all(map(_is_json_number, v)), "a list of numbers")
     fields["outcome"] = tuple(_to_float(v) for v in outcome)
     return fields
@@ -302,5 +321,6 @@ def _csv_fields(path: Path, line: int, row: list[str], columns: dict[str, int]) 
         "value": number("value", empty=math.nan),
         "rater": text("rater"),
         "time": number("time"),
+        **{name: number(name, empty=math.nan) for name in NOMINATION_FIELDS if name in columns},
         "outcome": tuple(number(f"outcome_{i}") for i in range(d)),
     }

@@ -1,10 +1,10 @@
 """What the terminal and the web rater share: the scale, the question, the animation.
 
-A person rates one rollout at a time. The learner's :meth:`RatingStore.ask
-<rewardgp.raters.store.RatingStore.ask>` hands a :class:`HumanRater` one rollout with its
-:class:`Question` (which question of how many, why it is asked) and commits each answer
-before the next question. Answers are checked against the run's :class:`RatingScale` where
-they enter, with a message a person can act on.
+A person rates one rollout at a time. The learner's asker (:func:`rewardgp.raters.asker.ask`)
+hands a :class:`HumanRater` one rollout with its :class:`~rewardgp.raters.feedback.Query`
+(which question of how many, why it is asked) and commits each answer before the next
+question. Answers are checked against the run's :class:`RatingScale` where they enter, with a
+message a person can act on.
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ import torch
 from torch import Tensor
 
 from rewardgp.raters.base import Rater
+from rewardgp.raters.feedback import Query
 from rewardgp.tasks.base import Rollouts
 
 if TYPE_CHECKING:
@@ -115,39 +116,6 @@ class RatingScale:
         return RatingScale(float(low), float(high), step)
 
 
-@dataclass(frozen=True)
-class Question:
-    """What a person is asked, besides the rollout itself.
-
-    Attributes:
-        query_id: The store's id of the question (an answer names it).
-        rollout_id: The rollout to rate.
-        iteration: The learner's policy update in which it is asked.
-        kind: ``"initial"`` (before the reward model exists), ``"query"`` (the acquisition
-            function nominated it) or ``"all"``.
-        number: Which question this is in the run, from 1.
-        expected: How many questions the learner expects to ask in all (``None``: not known yet).
-        at_most: The most it can ask under its configuration (``None``: not known).
-    """
-
-    query_id: int
-    rollout_id: int
-    iteration: int
-    kind: str
-    number: int
-    expected: int | None = None
-    at_most: int | None = None
-
-    def progress(self) -> str:
-        """``"question 3 of about 20 (at most 202)"``."""
-        text = f"question {self.number}"
-        if self.expected is not None:
-            text += f" of about {self.expected}"
-        if self.at_most is not None:
-            text += f" (at most {self.at_most})"
-        return text
-
-
 class RaterClosed(RuntimeError):
     """The person went away (end of input, server closed): the run stops; its ratings are stored."""
 
@@ -156,8 +124,8 @@ class HumanRater(Rater):
     """A person rating one rollout at a time on a :class:`RatingScale`.
 
     Subclasses implement :meth:`ask`. Used alone, :meth:`rate` asks about each rollout in
-    turn; inside a run, the store's :meth:`~rewardgp.raters.store.RatingStore.ask` calls
-    :meth:`ask` with the question's id and commits each answer.
+    turn; inside a run, the asker (:func:`rewardgp.raters.asker.ask`) calls :meth:`ask` with the
+    query the store opened and commits each answer.
 
     Args:
         scale: The rating scale (``(low, high)`` or a :class:`RatingScale`); 0 .. 10 by default.
@@ -170,12 +138,12 @@ class HumanRater(Rater):
         self._local_questions = 0
 
     @abstractmethod
-    def ask(self, rollout: Rollouts, question: Question, *, store: RatingStore | None = None) -> float:
+    def ask(self, rollout: Rollouts, query: Query, *, store: RatingStore | None = None) -> float:
         """The rating of one rollout (``nan``: skipped), on :attr:`scale`.
 
         Args:
             rollout: A batch of one rollout.
-            question: Which question it is.
+            query: Which question it is (with ``expected`` and ``at_most`` when known).
             store: The run's store, where the rater may commit the answer itself
                 (:meth:`~rewardgp.raters.store.RatingStore.answer`) before acknowledging it.
         """
@@ -185,14 +153,14 @@ class HumanRater(Rater):
         values = []
         for j in range(len(rollouts)):
             self._local_questions += 1
-            question = Question(
+            query = Query(
                 query_id=self._local_questions,
                 rollout_id=j,
                 iteration=0,
                 kind="query",
                 number=self._local_questions,
             )
-            values.append(self.ask(rollouts[j], question))
+            values.append(self.ask(rollouts[j], query))
         return torch.tensor(values, dtype=torch.float64)
 
     def start(self) -> None:

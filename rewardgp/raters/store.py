@@ -59,17 +59,16 @@ import threading
 import time
 from collections.abc import Iterable, Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import Tensor
 
+from rewardgp.raters.feedback import KINDS, Query, Rating
 from rewardgp.tasks.base import Rollouts
 
 SCHEMA_VERSION = 2
-KINDS = ("initial", "query", "all", "imported")
 
 _SCHEMA = """
 CREATE TABLE meta (
@@ -160,7 +159,6 @@ _KEYS = {
 }
 _GENERATED = {"queries": "query_id", "ratings": "rating_id"}  # AUTOINCREMENT: SQLite picks the id
 _SQLITE_HEADER = b"SQLite format 3\x00"
-_INT64_MAX = 2**63 - 1
 
 
 class StoreMismatchError(ValueError):
@@ -186,88 +184,6 @@ class NotAStoreError(ValueError):
 
 class QueryClosedError(ValueError):
     """An answer to a query that is not open: unknown, already answered, or skipped."""
-
-
-@dataclass(frozen=True)
-class StoredQuery:
-    """One question as the store keeps it.
-
-    Attributes:
-        query_id: The store's id of the question (increasing in the order asked).
-        rollout_id: The rollout asked about.
-        iteration: The learner's iteration when it was asked.
-        kind: ``"initial"``, ``"query"``, ``"all"`` (or ``"imported"``).
-        number: Its position among all questions of the run, from 1.
-        status: ``"open"``, ``"answered"`` or ``"skipped"``.
-        asked: When it was first asked (Unix seconds).
-        acquisition_value: u(o+) when nominated (``nan`` for initial and ``all`` questions).
-        ratio: sigma(o+)/sigma_n when nominated (``nan`` likewise).
-    """
-
-    query_id: int
-    rollout_id: int
-    iteration: int
-    kind: str
-    number: int
-    status: str
-    asked: float
-    acquisition_value: float = math.nan
-    ratio: float = math.nan
-
-
-@dataclass(frozen=True)
-class StoredRating:
-    """One answer with what it answered.
-
-    Attributes:
-        query_id: The question answered.
-        rollout_id: The rated rollout.
-        iteration: The iteration the question was asked in.
-        kind: Why it was asked (see :class:`StoredQuery`).
-        value: The rating, ``nan`` when the rater skipped it.
-        rater: Who answered (``"web"``, ``"terminal"``, a programmed rater's class name...).
-        time: When the answer was committed (Unix seconds).
-        outcome: ``d`` outcome features of the rated rollout.
-    """
-
-    query_id: int
-    rollout_id: int
-    iteration: int
-    kind: str
-    value: float
-    rater: str
-    time: float
-    outcome: tuple[float, ...]
-
-    def validate(self) -> None:
-        """Check every field's type and range (an answer from outside, before it is stored).
-
-        Raises:
-            ValueError: ``"field 'iteration': must be ..."``, naming the first bad field.
-        """
-        for name in ("query_id", "rollout_id", "iteration"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= _INT64_MAX:
-                raise ValueError(f"field {name!r}: must be an integer from 0 to 2**63 - 1; got {value!r}")
-        if self.kind not in KINDS:
-            raise ValueError(f"field 'kind': must be one of {KINDS}; got {self.kind!r}")
-        if not _is_number(self.value) or math.isinf(self.value):
-            raise ValueError(f"field 'value': must be a finite number (or nan: skipped); got {self.value!r}")
-        if not isinstance(self.rater, str) or not self.rater:
-            raise ValueError(f"field 'rater': must be a non-empty name; got {self.rater!r}")
-        if not _is_number(self.time) or not math.isfinite(self.time):
-            raise ValueError(f"field 'time': must be a finite number of seconds; got {self.time!r}")
-        outcome = self.outcome
-        if (
-            not isinstance(outcome, tuple)
-            or not outcome
-            or not all(_is_number(v) and math.isfinite(v) for v in outcome)
-        ):
-            raise ValueError(f"field 'outcome': must be one or more finite numbers; got {outcome!r}")
-
-
-def _is_number(x: object) -> bool:
-    return isinstance(x, int | float) and not isinstance(x, bool)
 
 
 def _nan_to_none(x: float | None) -> float | None:
@@ -789,9 +705,9 @@ class RatingStore:
         return (Path(rows[0][0]), rows[0][1]) if rows else None
 
     # ------------------------------------------------------------------ queries
-    def _query_from_row(self, row: sqlite3.Row) -> StoredQuery:
+    def _query_from_row(self, row: sqlite3.Row) -> Query:
         number = self._read("SELECT COUNT(*) FROM queries WHERE query_id <= ?", (row["query_id"],))[0][0]
-        return StoredQuery(
+        return Query(
             query_id=row["query_id"],
             rollout_id=row["rollout_id"],
             iteration=row["iteration"],
@@ -811,7 +727,7 @@ class RatingStore:
         kind: str,
         acquisition_value: float = math.nan,
         ratio: float = math.nan,
-    ) -> StoredQuery:
+    ) -> Query:
         """The question about ``rollout_id``: opened now, or the one asked before (a resumed run).
 
         Raises:
@@ -843,12 +759,12 @@ class RatingStore:
                 )
         return self._query_from_row(row)
 
-    def query(self, query_id: int) -> StoredQuery | None:
+    def query(self, query_id: int) -> Query | None:
         """The question ``query_id``, or ``None`` if there is none."""
         rows = self._read("SELECT * FROM queries WHERE query_id = ?", (int(query_id),))
         return self._query_from_row(rows[0]) if rows else None
 
-    def queries(self, *, status: str | None = None) -> list[StoredQuery]:
+    def queries(self, *, status: str | None = None) -> list[Query]:
         """Every question in the order asked (only those with ``status`` when given)."""
         if status is None:
             rows = self._read("SELECT * FROM queries ORDER BY query_id")
@@ -893,7 +809,7 @@ class RatingStore:
         *,
         rater: str,
         rater_state: Any = None,
-    ) -> StoredRating:
+    ) -> Rating:
         """Commit the answer to an open question (``nan`` = skipped); durable on return.
 
         Raises:
@@ -904,9 +820,7 @@ class RatingStore:
         """
         return self.answer_many([(query_id, value)], rater=rater, rater_state=rater_state)[0]
 
-    def answer_many(
-        self, answers: Sequence[tuple[int, float]], *, rater: str, rater_state: Any = None
-    ) -> list[StoredRating]:
+    def answer_many(self, answers: Sequence[tuple[int, float]], *, rater: str, rater_state: Any = None) -> list[Rating]:
         """Commit several answers in one transaction (all or none); see :meth:`answer`.
 
         Args:
@@ -954,13 +868,14 @@ class RatingStore:
         return [self.rating(q) for q, _ in checked]
 
     _RATING_SQL = (
-        "SELECT r.query_id, r.rollout_id, q.iteration, q.kind, r.value, r.rater, r.time, o.outcome"
+        "SELECT r.query_id, r.rollout_id, q.iteration, q.kind, r.value, r.rater, r.time, o.outcome,"
+        " q.acquisition_value, q.ratio"
         " FROM ratings r JOIN queries q ON q.query_id = r.query_id JOIN rollouts o ON o.rollout_id = r.rollout_id"
     )
 
     @staticmethod
-    def _rating_from_row(row: sqlite3.Row) -> StoredRating:
-        return StoredRating(
+    def _rating_from_row(row: sqlite3.Row) -> Rating:
+        return Rating(
             query_id=row[0],
             rollout_id=row[1],
             iteration=row[2],
@@ -969,14 +884,16 @@ class RatingStore:
             rater=row[5],
             time=row[6],
             outcome=tuple(json.loads(row[7])),
+            acquisition_value=_none_to_nan(row[8]),
+            ratio=_none_to_nan(row[9]),
         )
 
-    def rating(self, query_id: int) -> StoredRating | None:
+    def rating(self, query_id: int) -> Rating | None:
         """The answer to ``query_id``, or ``None`` while it is open (or unknown)."""
         rows = self._read(self._RATING_SQL + " WHERE r.query_id = ?", (int(query_id),))
         return self._rating_from_row(rows[0]) if rows else None
 
-    def ratings(self) -> list[StoredRating]:
+    def ratings(self) -> list[Rating]:
         """Every answer, in the order the questions were asked (skipped ones with ``nan``)."""
         return [self._rating_from_row(r) for r in self._read(self._RATING_SQL + " ORDER BY r.query_id")]
 
@@ -1033,15 +950,15 @@ class RatingStore:
                 )
 
     # ------------------------------------------------------------------ answers from elsewhere
-    def record_answers(self, answers: Sequence[StoredRating], *, origins: Sequence[str] | None = None) -> int:
+    def record_answers(self, answers: Sequence[Rating], *, origins: Sequence[str] | None = None) -> int:
         """Record answers given elsewhere (another store's export) with their rollouts' outcomes.
 
-        All or none, in one transaction. Each answer must pass :meth:`StoredRating.validate`,
+        All or none, in one transaction. Each answer must pass :meth:`Rating.validate`,
         lie on the store's rating scale (meta ``scale``, when it has one) and have an outcome
         of the store's dimension (that of its rollouts, or of the first answer). A rollout
         already in the store must have the same outcome, and an answer already there the same
         value; it is then not added again. A new answer gets a new question id, its question
-        the answer's kind, iteration and time.
+        the answer's kind, iteration, time, acquisition value and ratio.
 
         Args:
             answers: The answers (``query_id`` is not kept: the store numbers its questions).
@@ -1111,6 +1028,8 @@ class RatingStore:
                     "rollout_id": r.rollout_id,
                     "iteration": r.iteration,
                     "kind": r.kind,
+                    "acquisition_value": _nan_to_none(r.acquisition_value),
+                    "ratio": _nan_to_none(r.ratio),
                     "asked": r.time,
                     "status": "skipped" if skipped else "answered",
                 }

@@ -17,9 +17,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, TextIO
 
+from rewardgp.raters.feedback import Query
 from rewardgp.raters.human import (
     HumanRater,
-    Question,
     RaterClosed,
     RatingScale,
     Renderer,
@@ -76,24 +76,22 @@ class TerminalRater(HumanRater):
         out = self.output if self.output is not None else sys.stdout
         print(text, file=out, flush=True)
 
-    def ask(self, rollout: Rollouts, question: Question, *, store: RatingStore | None = None) -> float:
+    def ask(self, rollout: Rollouts, query: Query, *, store: RatingStore | None = None) -> float:
         """Print the question, read answers until one is valid; ``nan`` when skipped."""
         self._print()
-        self._print(
-            f"{question.progress().capitalize()}: rollout {question.rollout_id}, iteration {question.iteration}"
-        )
+        self._print(f"{query.progress().capitalize()}: rollout {query.rollout_id}, iteration {query.iteration}")
         for name, value in outcome_lines(rollout, self.outcome_names):
             self._print(f"  {name:>12} = {value}")
         if self.render is not None:
             render_animation(
                 self.render,
                 rollout,
-                rollout_id=question.rollout_id,
+                rollout_id=query.rollout_id,
                 render_dir=self.render_dir,
                 store=store,
                 every=self.frames_every,
             )
-            self._print(f"  animation: {self.render_dir / f'rollout_{question.rollout_id}.gif'}")
+            self._print(f"  animation: {self.render_dir / f'rollout_{query.rollout_id}.gif'}")
         prompt = f"Rating {self.scale.describe()} (s to skip): "
         while True:
             try:

@@ -47,9 +47,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
 from urllib.parse import urlsplit
 
+from rewardgp.raters.feedback import Query
 from rewardgp.raters.human import (
     HumanRater,
-    Question,
     RaterClosed,
     RatingScale,
     Renderer,
@@ -230,7 +230,7 @@ def reachable_hosts(host: str) -> list[str]:
 
 @dataclass
 class _Open:
-    question: Question
+    query: Query
     media: bytes | None
     features: list[tuple[str, str]]
     answer: float | None = None
@@ -329,7 +329,7 @@ class WebRater(HumanRater):
         self.output = output
         self._cond = threading.Condition()
         self._open: _Open | None = None
-        self._last: Question | None = None
+        self._last: Query | None = None
         self._media: dict[int, bytes] = {}
         self._closed_queries: set[int] = set()
         self._store: RatingStore | None = None
@@ -447,7 +447,7 @@ class WebRater(HumanRater):
             self._server = None
 
     # ------------------------------------------------------------------ the learner's side
-    def ask(self, rollout: Rollouts, question: Question, *, store: RatingStore | None = None) -> float:
+    def ask(self, rollout: Rollouts, query: Query, *, store: RatingStore | None = None) -> float:
         """Show the question on the page and wait for its answer (``nan``: skipped)."""
         if self._server is None:
             self.start()
@@ -456,18 +456,18 @@ class WebRater(HumanRater):
             media = render_animation(
                 self.render,
                 rollout,
-                rollout_id=question.rollout_id,
+                rollout_id=query.rollout_id,
                 render_dir=self.render_dir,
                 store=store,
                 every=self.frames_every,
             )
-        current = _Open(question, media, outcome_lines(rollout, self.outcome_names))
+        current = _Open(query, media, outcome_lines(rollout, self.outcome_names))
         with self._cond:
             self._store = store
             self._open = current
-            self._last = question
+            self._last = query
             if media is not None:
-                self._media = {question.query_id: media}
+                self._media = {query.query_id: media}
             self._cond.notify_all()
             while not current.done.is_set():
                 if self._finished:
@@ -501,13 +501,13 @@ class WebRater(HumanRater):
             return 400, {"error": "an answer skips or gives a value, not both; nothing changed"}
         with self._cond:
             current = self._open
-            if current is None or current.question.query_id != qid:
+            if current is None or current.query.query_id != qid:
                 if qid in self._closed_queries:
                     reason = f"question {qid} is closed: it was answered already"
                 elif current is None:
                     reason = f"question {qid} is not open: no question is open now"
                 else:
-                    reason = f"question {qid} is not open: the open question is {current.question.query_id}"
+                    reason = f"question {qid} is not open: the open question is {current.query.query_id}"
                 return 409, {"error": reason + "; nothing changed"}
             if skip:
                 value = math.nan
@@ -533,9 +533,9 @@ class WebRater(HumanRater):
             self._open = None
             self._cond.notify_all()
         message = (
-            f"Skipped question {current.question.number}."
+            f"Skipped question {current.query.number}."
             if skip
-            else f"Saved {value:g} for question {current.question.number}."
+            else f"Saved {value:g} for question {current.query.number}."
         )
         return 200, {"ok": True, "message": message, "query_id": qid, "value": None if skip else value}
 
@@ -549,11 +549,11 @@ class WebRater(HumanRater):
             status = "open"
         else:
             status = "waiting"
-        reference = current.question if current is not None else last
+        reference = current.query if current is not None else last
         asked = reference.number if reference is not None else 0
         question = None
         if current is not None:
-            q = current.question
+            q = current.query
             question = {
                 "query_id": q.query_id,
                 "rollout_id": q.rollout_id,

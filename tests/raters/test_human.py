@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from rewardgp.raters.human import Question, RatingScale, gif_bytes
+from rewardgp.raters.human import RatingScale, gif_bytes
 
 
 @pytest.mark.parametrize(
@@ -55,12 +55,6 @@ def test_scale_steps():
     with pytest.raises(ValueError, match="scale must be"):
         RatingScale.of("0-10")
     assert RatingScale.of((1, 7)) == RatingScale(1.0, 7.0)
-
-
-def test_question_progress():
-    q = Question(query_id=4, rollout_id=9, iteration=1, kind="query", number=3, expected=20, at_most=202)
-    assert q.progress() == "question 3 of about 20 (at most 202)"
-    assert Question(1, 2, 0, "initial", 1).progress() == "question 1"
 
 
 def test_gif_keeps_every_frame_and_holds_the_last():

@@ -158,10 +158,10 @@ class Scripted(HumanRater):
         super().__init__(scale=(0, 10))
         self.answers, self.store, self.seen = list(answers), store, []
 
-    def ask(self, rollout, question, *, store=None):
+    def ask(self, rollout, query, *, store=None):
         # Every earlier answer is committed before the next question is put.
-        assert all(q.status != "open" for q in self.store.queries() if q.query_id < question.query_id)
-        self.seen.append(question)
+        assert all(q.status != "open" for q in self.store.queries() if q.query_id < query.query_id)
+        self.seen.append(query)
         return self.answers.pop(0)
 
 
@@ -204,6 +204,20 @@ def small_run(tmp_path, iterations=2):
     return learner, store
 
 
+def test_with_a_store_the_learner_keeps_the_answers_as_stored(tmp_path):
+    learner, store = small_run(tmp_path)
+    assert learner.ratings == store.ratings() and all(r.query_id is not None for r in learner.ratings)
+    # A checkpoint written before ratings carried their question: each is completed from the store.
+    state = learner.state_dict()
+    keys = ("iteration", "rollout_id", "value", "acquisition_value", "ratio", "kind")
+    old = {**state, "ratings": [{key: r[key] for key in keys} for r in state["ratings"]]}
+    task = ToyTask()
+    resumed = ActiveRewardLearner(task, NoisyRater(task), learner.config, seed=0, store=store)
+    resumed.load_state_dict(old)
+    assert resumed.ratings == store.ratings()
+    store.close()
+
+
 @pytest.mark.parametrize("suffix", [".csv", ".jsonl"])
 def test_export_import_trains_the_same_reward_model(tmp_path, suffix):
     learner, store = small_run(tmp_path)
@@ -220,6 +234,32 @@ def test_export_import_trains_the_same_reward_model(tmp_path, suffix):
     mean_b = RewardGP(o2, r2).fit().predict(test)[0]
     assert torch.equal(mean_a, mean_b)
     again.close()
+    store.close()
+
+
+@pytest.mark.parametrize("suffix", [".csv", ".jsonl"])
+def test_a_file_without_the_nomination_fields_imports(tmp_path, suffix):
+    _, store = small_run(tmp_path, iterations=1)
+    file = export_ratings(store, tmp_path / f"ratings{suffix}")
+    if suffix == ".csv":  # an export of an earlier version: no acquisition_value, ratio columns
+        rows = [line.split(",") for line in file.read_text().splitlines()]
+        keep = [j for j, name in enumerate(rows[0]) if name not in ("acquisition_value", "ratio")]
+        file.write_text("".join(",".join(row[j] for j in keep) + "\n" for row in rows))
+    else:
+        records = [json.loads(line) for line in file.read_text().splitlines()]
+        file.write_text(
+            "".join(
+                json.dumps({k: v for k, v in r.items() if k not in ("acquisition_value", "ratio")}) + "\n"
+                for r in records
+            )
+        )
+    assert any(math.isfinite(r.ratio) for r in store.ratings())
+    with RatingStore(tmp_path / "again.sqlite") as again:
+        assert import_ratings(again, file) == store.num_queries
+        assert [(r.rollout_id, r.value, r.time, r.outcome) for r in again.ratings()] == [
+            (r.rollout_id, r.value, r.time, r.outcome) for r in store.ratings()
+        ]
+        assert all(math.isnan(r.acquisition_value) and math.isnan(r.ratio) for r in again.ratings())
     store.close()
 
 

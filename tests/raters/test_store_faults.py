@@ -192,6 +192,8 @@ BAD_IMPORTS = {
     "iteration -7 in CSV": ("csv", _csv_change("iteration", "-7"), 3, "iteration"),
     "time inf": ("jsonl", _jsonl_set("time", "1e999"), 2, "time"),
     "time 'inf' in CSV": ("csv", _csv_change("time", "inf"), 3, "time"),
+    'ratio "high"': ("jsonl", _jsonl_set("ratio", '"high"'), 2, "ratio"),
+    "acquisition value 'x' in CSV": ("csv", _csv_change("acquisition_value", "x"), 3, "acquisition_value"),
 }
 
 

@@ -20,7 +20,8 @@ import pytest
 import torch
 
 from rewardgp.raters import web
-from rewardgp.raters.human import Question, gif_bytes
+from rewardgp.raters.feedback import Query
+from rewardgp.raters.human import gif_bytes
 from rewardgp.raters.store import RatingStore
 from rewardgp.raters.web import MAX_BODY_BYTES, WebRater, is_loopback
 from rewardgp.tasks.base import Rollouts
@@ -44,7 +45,7 @@ class Asking:
         self.store.record_rollouts(batch, rollout_ids=[0], iteration=0)
         stored = self.store.open_query(0, iteration=0, kind="initial")
         self.qid = stored.query_id
-        question = Question(query_id=self.qid, rollout_id=0, iteration=0, kind="initial", number=stored.number)
+        question = Query(query_id=self.qid, rollout_id=0, iteration=0, kind="initial", number=stored.number)
         self.rater = WebRater(port=0, output=io.StringIO(), **options)
         self.rater.start()
         self.result = {}

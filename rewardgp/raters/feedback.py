@@ -1,0 +1,133 @@
+"""A question about one rollout and its answer: what the store records, a person sees and the learner keeps.
+
+A :class:`Query` is put to a rater (Daniel et al. 2014, Table I, "query the expert"); a
+:class:`Rating` is its answer with what it answered. The store
+(:mod:`rewardgp.raters.store`) returns both, a :class:`~rewardgp.raters.human.HumanRater` is
+shown a ``Query``, and :class:`~rewardgp.active.ActiveRewardLearner` keeps a ``Rating`` per
+question, in its checkpoint as :meth:`Rating.state_dict`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any
+
+KINDS = ("initial", "query", "all", "imported")
+_INT64_MAX = 2**63 - 1
+
+
+@dataclass(frozen=True)
+class Query:
+    """One question about one rollout, as asked and stored.
+
+    Attributes:
+        query_id: The store's id of the question (increasing in the order asked; an answer names it).
+        rollout_id: The rollout asked about.
+        iteration: The learner's iteration (policy update) in which it is asked.
+        kind: ``"initial"`` (before the reward model exists), ``"query"`` (the acquisition
+            function nominated it), ``"all"`` (or ``"imported"``).
+        number: Its position among all questions of the run, from 1.
+        status: ``"open"``, ``"answered"`` or ``"skipped"``.
+        asked: When it was first asked (Unix seconds; ``nan`` when no store recorded it).
+        acquisition_value: u(o+) when nominated (``nan`` for initial and ``all`` questions).
+        ratio: sigma(o+)/sigma_n when nominated (``nan`` likewise).
+        expected: How many questions the learner expects to ask in all, when it is shown to a
+            person (``None``: not known).
+        at_most: The most it can ask under its configuration, when it is shown to a person
+            (``None``: not known).
+    """
+
+    query_id: int
+    rollout_id: int
+    iteration: int
+    kind: str
+    number: int
+    status: str = "open"
+    asked: float = math.nan
+    acquisition_value: float = math.nan
+    ratio: float = math.nan
+    expected: int | None = None
+    at_most: int | None = None
+
+    def progress(self) -> str:
+        """``"question 3 of about 20 (at most 202)"``."""
+        text = f"question {self.number}"
+        if self.expected is not None:
+            text += f" of about {self.expected}"
+        if self.at_most is not None:
+            text += f" (at most {self.at_most})"
+        return text
+
+
+@dataclass(frozen=True)
+class Rating:
+    """One answer with what it answered.
+
+    Attributes:
+        query_id: The question answered (``None`` when no store numbered it).
+        rollout_id: The rated rollout.
+        iteration: The iteration the question was asked in.
+        kind: Why it was asked (see :class:`Query`).
+        value: The rating, ``nan`` when the rater skipped it.
+        rater: Who answered (``"web"``, ``"terminal"``, a programmed rater's class name...).
+        time: When the answer was committed (Unix seconds; ``nan`` when no store recorded it,
+            so that a run without a store is the same for the same seed).
+        outcome: ``d`` outcome features of the rated rollout.
+        acquisition_value: u(o+) when it was nominated (``nan`` for initial and ``all`` ratings).
+        ratio: sigma(o+)/sigma_n when it was asked (``nan`` likewise).
+    """
+
+    query_id: int | None
+    rollout_id: int
+    iteration: int
+    kind: str
+    value: float
+    rater: str
+    time: float
+    outcome: tuple[float, ...]
+    acquisition_value: float = math.nan
+    ratio: float = math.nan
+
+    def validate(self) -> None:
+        """Check every field's type and range (an answer from outside, before it is stored).
+
+        Raises:
+            ValueError: ``"field 'iteration': must be ..."``, naming the first bad field.
+        """
+        for name in ("query_id", "rollout_id", "iteration"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= _INT64_MAX:
+                raise ValueError(f"field {name!r}: must be an integer from 0 to 2**63 - 1; got {value!r}")
+        if self.kind not in KINDS:
+            raise ValueError(f"field 'kind': must be one of {KINDS}; got {self.kind!r}")
+        if not _is_number(self.value) or math.isinf(self.value):
+            raise ValueError(f"field 'value': must be a finite number (or nan: skipped); got {self.value!r}")
+        if not isinstance(self.rater, str) or not self.rater:
+            raise ValueError(f"field 'rater': must be a non-empty name; got {self.rater!r}")
+        if not _is_number(self.time) or not math.isfinite(self.time):
+            raise ValueError(f"field 'time': must be a finite number of seconds; got {self.time!r}")
+        outcome = self.outcome
+        if (
+            not isinstance(outcome, tuple)
+            or not outcome
+            or not all(_is_number(v) and math.isfinite(v) for v in outcome)
+        ):
+            raise ValueError(f"field 'outcome': must be one or more finite numbers; got {outcome!r}")
+        for name in ("acquisition_value", "ratio"):
+            value = getattr(self, name)
+            if not _is_number(value) or math.isinf(value):
+                raise ValueError(f"field {name!r}: must be a finite number (or nan: not nominated); got {value!r}")
+
+    def state_dict(self) -> dict[str, Any]:
+        """The fields as plain values (the outcome a list of floats), for a checkpoint."""
+        return {**asdict(self), "outcome": [float(v) for v in self.outcome]}
+
+    @classmethod
+    def from_state_dict(cls, state: dict[str, Any]) -> Rating:
+        """The rating a :meth:`state_dict` holds."""
+        return cls(**{**state, "outcome": tuple(float(v) for v in state["outcome"])})
+
+
+def _is_number(x: object) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool)
