@@ -102,7 +102,9 @@ def _field_types(cls: type) -> dict[str, Any]:
     return {f.name: hints.get(f.name, f.type) for f in dataclasses.fields(cls)}
 
 
-def usage(name: str, cls: type, *, choices: Mapping[str, Any] | None = None) -> str:
+def usage(
+    name: str, cls: type, *, choices: Mapping[str, Any] | None = None, defaults: Mapping[str, Any] | None = None
+) -> str:
     """The ``--help`` text: every key with its type, default, meaning and allowed values."""
     docs = attribute_docs(cls)
     types = _field_types(cls)
@@ -115,6 +117,7 @@ def usage(name: str, cls: type, *, choices: Mapping[str, Any] | None = None) -> 
     ]
     for f in dataclasses.fields(cls):
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+        default = (defaults or {}).get(f.name, default)
         lines.append(f"  {f.name} ({_type_name(types[f.name])}, default {default!r})")
         if f.name in docs:
             lines.append(f"      {docs[f.name]}")
@@ -279,7 +282,8 @@ def hydra_main(
 
     argv = sys.argv[1:]
     if "--help" in argv or "-h" in argv:
-        print(usage(name, config_cls, choices={k: tuple(v) for k, v in (choices() if choices else {}).items()}))
+        allowed = {k: tuple(v) for k, v in (choices() if choices else {}).items()}
+        print(usage(name, config_cls, choices=allowed, defaults=defaults))
         sys.exit(0)
     if os.environ.get("REWARDGP_SMOKE") == "1" and smoke:
         argv = [a for a in argv if a.split("=", 1)[0] not in smoke] + [f"{k}={v}" for k, v in smoke.items()]

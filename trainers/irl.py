@@ -11,7 +11,7 @@ is :func:`rewardgp.experiments.irl.run`; see their docstrings for what a run dir
 
 from __future__ import annotations
 
-from rewardgp.experiments.irl import ENVS, METHODS, IRLExperiment, IRLRun, run
+from rewardgp.experiments.irl import IRL_ENVS, IRL_METHODS, IRLExperiment, IRLRun, run
 from trainers._app import hydra_main
 
 DEFAULTS = {"run_dir": "runs/irl/${env}_${method}_n${size}_d${demos}_s${seed}"}
@@ -31,5 +31,10 @@ def main(cfg: IRLExperiment) -> IRLRun:
 
 if __name__ == "__main__":
     hydra_main(
-        "irl", IRLExperiment, main, defaults=DEFAULTS, smoke=SMOKE, choices=lambda: {"method": METHODS, "env": ENVS}
+        "irl",
+        IRLExperiment,
+        main,
+        defaults=DEFAULTS,
+        smoke=SMOKE,
+        choices=lambda: {"method": IRL_METHODS.names(), "env": IRL_ENVS.names()},
     )

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from rewardgp._registry import Registry
 from rewardgp.irl.demonstrations import Demonstration, sample_demonstrations
 from rewardgp.irl.gpirl import GPIRLConfig, gpirl
 from rewardgp.irl.maxent import maxent_irl
@@ -30,8 +31,12 @@ from rewardgp.irl.metrics import expected_value_difference
 from rewardgp.irl.soft_vi import soft_value_iteration
 from rewardgp.logging import RunLogger, write_json
 
-METHODS = ("maxent", "gpirl")
-ENVS = ("objectworld", "highway")
+#: Random worlds by name: ``entry(size, *, generator, determinism, discount) -> world`` (a world has
+#: ``mdp``, ``features``, ``reward`` and ``describe()``).
+IRL_ENVS: Registry[Any] = Registry("IRL world")
+#: Learners by name: ``entry(cfg, world, demos, *, generator, logger) -> (result, objective per evaluation)``
+#: (a result has ``reward``, ``reward_for(features)`` and ``optimization``).
+IRL_METHODS: Registry[Any] = Registry("IRL method")
 
 
 @dataclass(frozen=True)
@@ -71,10 +76,8 @@ class IRLExperiment:
     run_dir: str = "runs/irl/run"
 
     def __post_init__(self) -> None:
-        if self.method not in METHODS:
-            raise ValueError(f"method must be one of {METHODS}; got {self.method!r}")
-        if self.env not in ENVS:
-            raise ValueError(f"env must be one of {ENVS}; got {self.env!r}")
+        IRL_METHODS.check(self.method)
+        IRL_ENVS.check(self.env)
         if self.demos < 1 or self.transfers < 0:
             raise ValueError(f"demos must be >= 1 and transfers >= 0; got {self.demos}, {self.transfers}")
         if self.size < 2:
@@ -102,20 +105,57 @@ class IRLRun:
     result: Any
 
 
+@IRL_ENVS.register("objectworld", help="Levine et al. 2011's objectworld, N x N cells (rewardgp.tasks.objectworld)")
+def _objectworld(size: int, *, generator: torch.Generator, determinism: float, discount: float) -> Any:
+    from rewardgp.tasks.objectworld import objectworld
+
+    return objectworld(size, determinism=determinism, discount=discount, generator=generator)
+
+
+@IRL_ENVS.register("highway", help="Levine et al. 2011's highway, a road of N cells (rewardgp.tasks.highway)")
+def _highway(size: int, *, generator: torch.Generator, determinism: float, discount: float) -> Any:
+    from rewardgp.tasks.highway import highway
+
+    # The toolkit's traffic density: 17 civilian and 3 police vehicles on 32 cells.
+    cars = (round(17 * size / 32), max(1, round(3 * size / 32)))
+    return highway(size, num_cars=cars, determinism=determinism, discount=discount, generator=generator)
+
+
 def build_world(env: str, size: int, *, generator: torch.Generator, determinism: float, discount: float) -> Any:
-    """A random world by name: an ``ObjectWorld`` or a ``Highway`` (both have ``mdp``,
-    ``features``, ``reward`` and ``describe()``)."""
-    if env == "objectworld":
-        from rewardgp.tasks.objectworld import objectworld
+    """A random world by name (:data:`IRL_ENVS`, or an import path)."""
+    return IRL_ENVS.get(env)(size, generator=generator, determinism=determinism, discount=discount)
 
-        return objectworld(size, determinism=determinism, discount=discount, generator=generator)
-    if env == "highway":
-        from rewardgp.tasks.highway import highway
 
-        # The toolkit's traffic density: 17 civilian and 3 police vehicles on 32 cells.
-        cars = (round(17 * size / 32), max(1, round(3 * size / 32)))
-        return highway(size, num_cars=cars, determinism=determinism, discount=discount, generator=generator)
-    raise ValueError(f"env must be one of {ENVS}; got {env!r}")
+@IRL_METHODS.register("maxent", help="MaxEnt IRL, linear in the features (Ziebart et al. 2008)")
+def _maxent(
+    cfg: IRLExperiment, world: Any, demos: Demonstration, *, generator: torch.Generator, logger: RunLogger | None
+) -> tuple[Any, list[float]]:
+    def log_objective(evaluation: int, value: float) -> None:
+        if logger is not None:
+            logger.scalars({"maxent/objective_per_evaluation": value}, evaluation)
+
+    result = maxent_irl(world.mdp, world.features, demos, progress=cfg.progress, callback=log_objective)
+    return result, [-v for v in result.optimization.values]
+
+
+@IRL_METHODS.register("gpirl", help="GPIRL, a GP reward on the features (Levine et al. 2011)")
+def _gpirl(
+    cfg: IRLExperiment, world: Any, demos: Demonstration, *, generator: torch.Generator, logger: RunLogger | None
+) -> tuple[Any, list[float]]:
+    def callback(stage: str, index: int, value: float) -> None:
+        if logger is not None and stage == "start":
+            logger.scalars({"gpirl/log_posterior_per_start": value}, index)
+        if logger is not None and stage == "evaluation":
+            logger.scalars({"gpirl/objective_per_evaluation": value}, index)
+
+    config = GPIRLConfig(inducing_count=cfg.inducing, initial_rewards=cfg.restarts)
+    result = gpirl(
+        world.mdp, world.features, demos, config=config, generator=generator, callback=callback, progress=cfg.progress
+    )
+    if logger is not None:
+        for index, value in enumerate(result.start_values):
+            logger.scalars({"gpirl/log_posterior_per_restart": value}, index)
+    return result, [-v for v in result.optimization.values]
 
 
 def run_protocol(cfg: IRLExperiment, *, logger: RunLogger | None = None) -> IRLRun:
@@ -126,36 +166,7 @@ def run_protocol(cfg: IRLExperiment, *, logger: RunLogger | None = None) -> IRLR
     expert = soft_value_iteration(world.mdp, world.reward).policy
     demos = sample_demonstrations(world.mdp, expert, num_trajectories=cfg.demos, horizon=length, generator=generator)
     start = time.perf_counter()
-    if cfg.method == "maxent":
-
-        def log_objective(evaluation: int, value: float) -> None:
-            if logger is not None:
-                logger.scalars({"maxent/objective_per_evaluation": value}, evaluation)
-
-        result = maxent_irl(world.mdp, world.features, demos, progress=cfg.progress, callback=log_objective)
-        objective = [-v for v in result.optimization.values]
-    else:
-
-        def callback(stage: str, index: int, value: float) -> None:
-            if logger is not None and stage == "start":
-                logger.scalars({"gpirl/log_posterior_per_start": value}, index)
-            if logger is not None and stage == "evaluation":
-                logger.scalars({"gpirl/objective_per_evaluation": value}, index)
-
-        config = GPIRLConfig(inducing_count=cfg.inducing, initial_rewards=cfg.restarts)
-        result = gpirl(
-            world.mdp,
-            world.features,
-            demos,
-            config=config,
-            generator=generator,
-            callback=callback,
-            progress=cfg.progress,
-        )
-        objective = [-v for v in result.optimization.values]
-        if logger is not None:
-            for index, value in enumerate(result.start_values):
-                logger.scalars({"gpirl/log_posterior_per_restart": value}, index)
+    result, objective = IRL_METHODS.get(cfg.method)(cfg, world, demos, generator=generator, logger=logger)
     fit_seconds = time.perf_counter() - start
 
     worlds = [world] + [
