@@ -12,7 +12,7 @@ is :func:`rewardgp.experiments.ioc.run`; see their docstrings for what a run dir
 
 from __future__ import annotations
 
-from rewardgp.experiments.ioc import IOC_TASKS, REWARDS, IOCExperiment, IOCRun, run
+from rewardgp.experiments.ioc import IOC_REWARDS, IOC_TASKS, IOCExperiment, IOCRun, run
 from rewardgp.tasks.driving import STYLES
 from trainers._app import hydra_main
 
@@ -34,6 +34,6 @@ def main(cfg: IOCExperiment) -> IOCRun:
 
 
 if __name__ == "__main__":
-    choices = {"task": (*IOC_TASKS.names(), "module:attribute"), "reward": REWARDS, "style": STYLES}
+    choices = {"task": (*IOC_TASKS.names(), "module:attribute"), "reward": IOC_REWARDS.names(), "style": STYLES}
     choices["optimal"] = ("local", "global")
     hydra_main("ioc", IOCExperiment, main, defaults=DEFAULTS, smoke=SMOKE, choices=lambda: choices)

@@ -45,7 +45,16 @@ IOC_TASKS.register("arm", help="a planar arm of `links` links (rewardgp.tasks.ar
 IOC_TASKS.register("driving", help="highway driving in `style` (rewardgp.tasks.driving)")(
     lambda cfg: Driving(style=cfg.style, **cfg.task_options)
 )
-REWARDS = ("linear", "gp")
+#: Parametric rewards by name: ``entry(cfg, task, demos, generator) -> IOCReward``.
+IOC_REWARDS: Registry[Any] = Registry("IOC reward")
+IOC_REWARDS.register("linear", help="linear in the task's features")(
+    lambda cfg, task, demos, generator: LinearReward.for_task(task)
+)
+IOC_REWARDS.register("gp", help="a GP on the reward inputs (GPIRL's kernel) plus linear control costs")(
+    lambda cfg, task, demos, generator: GPReward.for_task(
+        task, demos, num_inducing=cfg.num_inducing, generator=generator
+    )
+)
 
 
 @dataclass(frozen=True)
@@ -92,8 +101,7 @@ class IOCExperiment:
 
     def __post_init__(self) -> None:
         IOC_TASKS.check(self.task)
-        if self.reward not in REWARDS:
-            raise ValueError(f"reward must be one of {REWARDS}; got {self.reward!r}")
+        IOC_REWARDS.check(self.reward)
         if self.optimal not in ("local", "global"):
             raise ValueError(f"optimal must be 'local' or 'global'; got {self.optimal!r}")
         if self.style not in STYLES:
@@ -140,10 +148,8 @@ def make_task(cfg: IOCExperiment) -> Any:
 
 
 def make_reward(cfg: IOCExperiment, task: Any, demos: Trajectories, generator: torch.Generator) -> IOCReward:
-    """The parametric reward named by ``cfg`` (GP inducing inputs drawn with ``generator``)."""
-    if cfg.reward == "linear":
-        return LinearReward.for_task(task)
-    return GPReward.for_task(task, demos, num_inducing=cfg.num_inducing, generator=generator)
+    """The parametric reward ``cfg.reward`` names (GP inducing inputs drawn with ``generator``)."""
+    return IOC_REWARDS.get(cfg.reward)(cfg, task, demos, generator)
 
 
 def run_protocol(cfg: IOCExperiment, *, logger: RunLogger | None = None) -> IOCRun:
