@@ -125,9 +125,47 @@ class ActiveConfig:
             raise ValueError(f"max_queries_per_iteration must be >= 0; got {self.max_queries_per_iteration}")
 
 
+#: Why an iteration's reward update stopped asking (:attr:`IterationStats.stop_reason`).
+STOP_REASONS = {
+    "query budget": "max_queries_per_iteration questions were asked (or it is 0)",
+    "certain": "o+, the acquisition's argmax, is known well enough: sigma(o+)/sigma_n <= lambda",
+    "rated": "o+ is rated already (with top_k > 1: none of the k best is unrated and uncertain)",
+    "no candidates": "every candidate outcome was skipped by the rater",
+    "too few ratings for a GP": "the initial ratings were skipped, so no reward model exists yet",
+    "all rated": "mode all: every rollout of the iteration was rated",
+    "oracle": "mode oracle: no questions, REPS weighs the true reward",
+}
+
+
 @dataclass
 class IterationStats:
-    """What one iteration did, for logging."""
+    """What one iteration did (:meth:`ActiveRewardLearner.step` or :meth:`~ActiveRewardLearner.observe`).
+
+    Attributes:
+        iteration: The iteration's number, from 0 (the policy update it ends with is the
+            ``iteration + 1``-th).
+        queries: Questions asked in the whole run so far, this iteration's included (skipped
+            ones count).
+        new_ratings: Ratings given in this iteration (skipped questions do not count).
+        predicted_return: Mean reward of this iteration's rollouts as the policy update saw
+            it: the reward model's posterior mean (the true reward in mode ``oracle``).
+        true_return: The mean true reward of the updated policy; ``None`` as the learner
+            returns it (the protocol's :func:`~rewardgp.experiments.active.run_learner`
+            fills it in by :meth:`ActiveRewardLearner.evaluate`; a real robot has no true reward).
+        eta: REPS's temperature, the multiplier of its KL bound, in the units of the rewards
+            (Peters et al. 2010; :mod:`rewardgp.policy.reps`).
+        reps_kl: ``KL(p || q)`` of the REPS sample weights from the samples' distribution,
+            ``epsilon`` at an interior optimum of the dual.
+        policy_kl: ``E_s KL(new || old)`` of the updated policy from the previous one over
+            the weighed contexts.
+        entropy: The updated policy's entropy (nats).
+        entropy_scaled: Whether the entropy bound scaled the covariance up (the entropy
+            fell by more than ``entropy_bound``).
+        stop_reason: Why the reward update stopped asking, a key of :data:`STOP_REASONS`.
+        hyperparameters: The reward model's hyperparameters after the update
+            (``signal_std``, ``noise_std``, ``lengthscale_mean``; only ``noise_std`` for a
+            kernel without one lengthscale per outcome); empty without a model.
+    """
 
     iteration: int
     queries: int
@@ -219,7 +257,17 @@ class ActiveRewardLearner:
         self.skipped: set[int] = set()
         self.batches: list[tuple[LinearGaussianPolicy, Tensor]] = []  # (policy that drew, library indices)
         self.iteration = 0
-        self._eval_contexts = task.sample_contexts(config.eval_rollouts, generator=eval_contexts_stream(seed))
+        self._eval_contexts_drawn: Tensor | None = None
+
+    @property
+    def _eval_contexts(self) -> Tensor:
+        """The evaluation's contexts, drawn from their own stream when first needed (a task
+        whose rollouts run elsewhere need not sample contexts)."""
+        if self._eval_contexts_drawn is None:
+            self._eval_contexts_drawn = self.task.sample_contexts(
+                self.config.eval_rollouts, generator=eval_contexts_stream(self.seed)
+            )
+        return self._eval_contexts_drawn
 
     # ------------------------------------------------------------------ queries
     @property
@@ -409,12 +457,46 @@ class ActiveRewardLearner:
 
     # ------------------------------------------------------------------ the loop
     def step(self) -> IterationStats:
-        """One iteration of Table I."""
-        cfg = self.config
-        contexts = self.task.sample_contexts(cfg.rollouts_per_iteration, generator=self.generator)
+        """One iteration of Table I: :meth:`propose`, execute on the task, :meth:`observe`.
+
+        Returns:
+            What the iteration did (``true_return`` is ``None``: see :class:`IterationStats`).
+        """
+        contexts, parameters = self.propose()
+        return self.observe(self.task.execute(contexts, parameters))
+
+    def propose(self, contexts: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """The rollouts the next iteration executes: the first half of :meth:`step`.
+
+        Draws from the learning generator; the learner is otherwise unchanged, so that a
+        caller who executes the rollouts elsewhere (:mod:`rewardgp.experiments.asktell`)
+        passes them to :meth:`observe`.
+
+        Args:
+            contexts: ``n x c`` contexts to execute in, or ``None`` to draw
+                ``rollouts_per_iteration`` from the task.
+
+        Returns:
+            ``(contexts n x c, parameters n x p)``, the parameters drawn from the policy.
+        """
+        if contexts is None:
+            contexts = self.task.sample_contexts(self.config.rollouts_per_iteration, generator=self.generator)
         features = self.task.context_features(contexts)
-        parameters = self.policy.sample(features, generator=self.generator)
-        batch = self.task.execute(contexts, parameters)
+        return contexts, self.policy.sample(features, generator=self.generator)
+
+    def observe(self, batch: Rollouts) -> IterationStats:
+        """The rest of an iteration on the executed ``batch``: the second half of :meth:`step`.
+
+        The batch joins the library (and the store), the reward update asks the rater while
+        the lambda rule says so, and REPS updates the policy on the reward model's mean.
+
+        Args:
+            batch: The rollouts of the parameters :meth:`propose` gave, executed.
+
+        Returns:
+            What the iteration did (``true_return`` is ``None``: see :class:`IterationStats`).
+        """
+        cfg = self.config
         start = int(self.library.rollout_ids.max()) + 1 if len(self.library) else 0
         ids = torch.arange(start, start + len(batch))
         indices = self.library.add(batch.outcomes.to(self.library.dtype), iteration=self.iteration, rollout_ids=ids)
