@@ -142,6 +142,48 @@ class TabularMDP:
         probabilities, successors = torch.topk(transitions, width, dim=-1)
         return cls(successors, probabilities, discount, initial)
 
+    @classmethod
+    def from_model(
+        cls,
+        transition_matrix: Tensor | np.ndarray,
+        initial_state_dist: Tensor | np.ndarray | None = None,
+        *,
+        discount: float = 1.0,
+        dtype: torch.dtype = torch.float64,
+        device: torch.device | str | None = None,
+    ) -> TabularMDP:
+        """Build from a dense model in seals' layout (``TabularModelPOMDP.transition_matrix``).
+
+        The arrays may be numpy or torch, in any floating dtype. Those given in a coarser dtype
+        than ``dtype`` (seals builds its matrices in float32; rows then sum to ``1 +- 4e-8`` in
+        float64) are divided by their sums (:func:`renormalize_rows`, with the given dtype's
+        rounding as the allowed error); those given in ``dtype`` or finer are taken as they are
+        and checked exactly, so a float64 array is used bit for bit.
+
+        Args:
+            transition_matrix: ``S x A x S`` probabilities ``P(s' | s, a)``, indexed
+                ``[s, a, s']`` as in seals and imitation.
+            initial_state_dist: ``S`` initial distribution; uniform when not given.
+            discount: ``gamma`` in ``[0, 1]``; 1 (the default, as imitation's) for a finite horizon.
+            dtype: The MDP's floating dtype.
+            device: Where the MDP lives (the arrays' device by default, the CPU for numpy).
+
+        Returns:
+            The MDP, stored sparsely (:meth:`from_dense`).
+        """
+        transitions = _as_model_array("transition_matrix", transition_matrix, ndim=3)
+        transitions = _in_dtype("transition_matrix", transitions, dtype=dtype, device=device)
+        initial = None
+        if initial_state_dist is not None:
+            initial = _as_model_array("initial_state_dist", initial_state_dist, ndim=1)
+            if initial.shape[0] != transitions.shape[0]:
+                raise ValueError(
+                    f"initial_state_dist must have {transitions.shape[0]} entries (one per state of "
+                    f"transition_matrix); got {initial.shape[0]}"
+                )
+            initial = _in_dtype("initial_state_dist", initial, dtype=dtype, device=transitions.device)
+        return cls.from_dense(transitions, discount=discount, initial=initial)
+
     @property
     def num_states(self) -> int:
         """``S``."""
@@ -349,6 +391,30 @@ def random_mdp(
         probabilities.view(num_states, num_actions, branch_factor),
         discount,
     )
+
+
+def _as_model_array(name: str, value: object, *, ndim: int) -> Tensor:
+    """A floating numpy array or tensor of ``ndim`` dimensions, as a tensor (no copy for numpy)."""
+    if isinstance(value, np.ndarray) and value.dtype.kind == "f":
+        value = torch.from_numpy(np.ascontiguousarray(value))
+    if not isinstance(value, Tensor) or not value.is_floating_point():
+        kind = f"{type(value).__name__} of {value.dtype}" if hasattr(value, "dtype") else type(value).__name__
+        raise ValueError(f"{name} must be a floating numpy array or tensor; got {kind}")
+    return as_tensor(name, value, ndim=ndim)
+
+
+def _in_dtype(name: str, value: Tensor, *, dtype: torch.dtype, device: torch.device | str | None) -> Tensor:
+    """``value`` in ``dtype`` on ``device``; rows rounded to a coarser dtype are renormalised first."""
+    if not dtype.is_floating_point:
+        raise ValueError(f"dtype must be a floating dtype; got {dtype}")
+    source = value.dtype
+    value = value.to(dtype=dtype, device=device if device is not None else value.device)
+    if torch.finfo(source).eps > torch.finfo(dtype).eps:
+        try:
+            value = renormalize_rows(value, precision=source)
+        except ValueError as err:
+            raise ValueError(f"{name}: {err}") from None
+    return value
 
 
 def _check_indices(name: str, value: object, size: int) -> Tensor:
