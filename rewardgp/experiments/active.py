@@ -51,9 +51,11 @@ class ActiveExperiment(ActiveConfig):
     :class:`~rewardgp.active.ActiveConfig`) and what the run is built from.
 
     Attributes:
-        task: A registered task (``via_point``, ``grasp``, ``pendulum``; :data:`TASKS`) or the
+        task: A registered task (``via_point``, ``grasp``, ``pendulum``, ``gym``; :data:`TASKS`) or the
             import path ``module:attribute`` of your own (called with ``**task_options``).
         object: ``task=grasp``: the object (:data:`rewardgp.tasks.grasp.OBJECTS`).
+        env_id: ``task=gym``: the gymnasium environment (``Reacher-v5``; :mod:`rewardgp.tasks.gym`).
+        env_options: ``task=gym``: keyword arguments of ``gymnasium.make``.
         task_options: Keyword arguments of the task's constructor.
         rater: ``expert`` (the programmed noisy expert), ``web`` (you, in a browser),
             ``terminal`` (you, at the terminal), or the import path of your own (called with
@@ -82,6 +84,8 @@ class ActiveExperiment(ActiveConfig):
 
     task: str = "via_point"
     object: str = "box_medium"
+    env_id: str | None = None
+    env_options: dict[str, Any] = field(default_factory=dict)
     task_options: dict[str, Any] = field(default_factory=dict)
     rater: str = "expert"
     rater_options: dict[str, Any] = field(default_factory=dict)
@@ -111,6 +115,14 @@ class ActiveExperiment(ActiveConfig):
 
             make_acquisition(self.acquisition, beta=self.ucb_beta, eta=self.hedge_eta)
         TASKS.check(self.task)
+        if self.task == "gym":
+            if self.env_id is None:
+                raise ValueError("task=gym needs env_id, a gymnasium environment (e.g. env_id=Reacher-v5)")
+            from rewardgp.tasks.gym import check_env_id
+
+            check_env_id(self.env_id)
+        elif self.env_id is not None or self.env_options:
+            raise ValueError(f"env_id and env_options are for task=gym; got task={self.task!r}")
         RATERS.check(self.rater)
         from rewardgp.models.registry import MODELS
 

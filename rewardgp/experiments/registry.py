@@ -49,6 +49,13 @@ def _pendulum(config: ActiveExperiment) -> EpisodicTask:
     return PendulumTask(**config.task_options)
 
 
+@TASKS.register("gym", help="a gymnasium environment `env_id` with `env_options` (rewardgp.tasks.gym)")
+def _gym(config: ActiveExperiment) -> EpisodicTask:
+    from rewardgp.tasks.gym import GymTask
+
+    return GymTask(config.env_id, env_options=config.env_options, **config.task_options)
+
+
 def make_task(config: ActiveExperiment) -> EpisodicTask:
     """The task ``config.task`` names (registered, or an import path)."""
     entry = TASKS.get(config.task)
