@@ -219,15 +219,38 @@ def _resume_command(name: str, argv: list[str], run_dir: str) -> str:
     return shlex.join(["python", "-m", f"trainers.{name}", *keep, f"run_dir={run_dir}", "resume=true"])
 
 
+def _dictionary_keys_added(argv: list[str], cls: type) -> list[str]:
+    """Overrides of a dictionary field as Hydra needs them when they add keys: ``model_options.nu=1.5``
+    and ``model_options={nu:1.5}`` become ``++model_options...`` (add or replace)."""
+    types = _field_types(cls)
+    out = []
+    for arg in argv:
+        key = arg.split("=", 1)[0]
+        top = key.lstrip("+").split(".", 1)[0]
+        inside = "=" in arg and typing.get_origin(types.get(top)) in (dict, Mapping)
+        out.append("++" + arg.lstrip("+") if inside else arg)
+    return out
+
+
+def _hydra_value(value: Any) -> str:
+    """A plain value in Hydra's override grammar (JSON, but dictionary keys unquoted)."""
+    import json
+
+    if isinstance(value, dict):
+        return "{" + ",".join(f"{k}:{_hydra_value(v)}" for k, v in value.items()) + "}"
+    if isinstance(value, list | tuple):
+        return "[" + ",".join(_hydra_value(v) for v in value) + "]"
+    return json.dumps(value)
+
+
 def _bound_overrides(argv: list[str], cls: type) -> list[str]:
     """``resume=true run_dir=DIR``: the keys DIR's run is bound to that the command line does not give.
 
     A resumed run continues as it was started; a bound key given with another value is refused
-    by the run (naming the key and both values), one not given is taken from the run.
+    by the run (naming the key and both values), one not given is taken from the run, and so
+    are the settings its latest session ran with (``iterations``, ``oracle``, ``plot_every``).
     """
-    import json
-
-    from rewardgp.experiments.rundir import read_binding
+    from rewardgp.experiments.rundir import SETTINGS, read_binding
 
     given = {a.split("=", 1)[0].lstrip("+"): a.split("=", 1)[1] for a in argv if "=" in a}
     if given.get("resume", "").lower() != "true" or "run_dir" not in given or not Path(given["run_dir"]).is_dir():
@@ -238,12 +261,13 @@ def _bound_overrides(argv: list[str], cls: type) -> list[str]:
         return []  # the run refuses it with the reason
     names = {f.name for f in dataclasses.fields(cls)}
     extra = []
-    for key, value in binding.items():
+    settings = binding.pop(SETTINGS, {})
+    for key, value in {**settings, **binding}.items():
         if key in given or key not in names:
             continue
         if isinstance(value, dict) and "sha256" in value:
             value = value["path"]
-        extra.append(f"{key}={json.dumps(value)}")
+        extra.append(f"{key}={_hydra_value(value)}")
     return extra
 
 
@@ -292,6 +316,7 @@ def hydra_main(
         check_overrides(config_cls, argv, defaults=defaults)
     except ConfigError as err:
         fail(str(err))
+    argv = _dictionary_keys_added(argv, config_cls)
     node = OmegaConf.structured(config_cls)
     OmegaConf.set_readonly(node, False)
     for key, value in (defaults or {}).items():

@@ -428,7 +428,8 @@ def run(
     torch.set_num_threads(config.threads)
     start = time.perf_counter()
     with RunDirectory(run_dir, resume=config.resume) as directory:
-        check_binding(directory, config.bound())
+        settings = {k: getattr(config, k) for k in ("iterations", "oracle", "plot_every")}
+        check_binding(directory, config.bound(), settings=settings)
         task = make_task(config) if task is None else task
         own_rater = rater is None  # a rater given is started and closed by its owner
         rater = make_rater(config, task) if own_rater else rater

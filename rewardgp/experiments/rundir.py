@@ -20,6 +20,8 @@ from rewardgp.logging import write_json
 
 LOCK = ".lock"
 BINDING = "experiment.json"
+#: The key of ``experiment.json`` under which the unbound settings of the latest run are kept.
+SETTINGS = "_settings"
 
 
 class RunDirectoryError(ValueError):
@@ -106,17 +108,28 @@ def read_binding(path: str | os.PathLike) -> dict[str, Any] | None:
         raise RunDirectoryError(f"{file} is not a run's binding ({err}); it cannot be resumed safely") from None
 
 
-def check_binding(directory: RunDirectory, bound: dict[str, Any]) -> None:
+def check_binding(directory: RunDirectory, bound: dict[str, Any], *, settings: dict[str, Any] | None = None) -> None:
     """Bind ``directory`` to ``bound`` (the first time), or check that it is bound to it.
+
+    Args:
+        directory: The live run directory.
+        bound: The keys that may not change when the run is resumed.
+        settings: Keys that may change (``iterations``, ``oracle``, ...), recorded under
+            ``"_settings"`` as the latest run used them: a resume that does not give them
+            takes them from there.
 
     Raises:
         RunDirectoryError: A bound key differs, naming the key and both values.
     """
     bound = _plain(bound)
     old = read_binding(directory.path)
-    if old is None:
-        write_json(directory.path / BINDING, bound)
-        return
+    if old is not None:
+        old = {k: v for k, v in old.items() if k != SETTINGS}
+        _compare(directory, old, bound)
+    write_json(directory.path / BINDING, {**bound, SETTINGS: _plain(settings or {})})
+
+
+def _compare(directory: RunDirectory, old: dict[str, Any], bound: dict[str, Any]) -> None:
     for key in sorted(set(old) | set(bound)):
         before, now = old.get(key, "<absent>"), bound.get(key, "<absent>")
         if _content(before) != _content(now):

@@ -37,13 +37,7 @@ def _stop_at(n):
     return stop
 
 
-@pytest.mark.parametrize(
-    "model",
-    [
-        {"model": "matern", "model_options": {"nu": 1.5}},
-        {"model": "deep_kernel", "model_options": {"feature_dim": 2, "hidden": [8], "seed": 0}},
-    ],
-)
+@pytest.mark.parametrize("model", [{"model": "matern", "model_options": {"nu": 1.5}}])  # deep kernel: test_cli
 def test_a_killed_run_with_its_own_model_resumes_to_the_uninterrupted_result(tmp_path, model):
     task = ToyTask()
     straight = replace(BASE, **model, run_dir=str(tmp_path / "straight"))

@@ -123,3 +123,52 @@ def test_resume_takes_the_run_configuration_and_refuses_a_changed_key(tmp_path):
         "resume with the same rater_scale, or start a new run_dir"
     )
     assert json.loads((run_dir / "summary.json").read_text()) == summary
+
+
+@pytest.mark.parametrize(
+    "model", [["model=matern"], ["model=deep_kernel", "model_options.feature_dim=2", "model_options.hidden=[8]"]]
+)
+def test_a_sigkilled_run_with_its_own_model_resumes_to_the_uninterrupted_result(tmp_path, model):
+    """Killed (SIGKILL) after its second checkpoint, resumed from the command line: identical history."""
+    import signal
+
+    from rewardgp.logging import load_checkpoint
+
+    tests = str(ROOT / "tests")
+    common = ["task=_toy:ToyTask", *model, "iterations=4", "rollouts_per_iteration=10", "eval_rollouts=10"]
+    common += ["oracle=false", "plot_every=0", "progress=false", "threshold=0.5"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": tests}
+    straight = subprocess.run(
+        [sys.executable, "-m", "trainers.active_reward", *common, f"run_dir={tmp_path / 'straight'}"],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert straight.returncode == 0, straight.stderr
+    killed = tmp_path / "killed"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "trainers.active_reward", *common, f"run_dir={killed}"],
+        cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and process.poll() is None:
+        try:
+            state = load_checkpoint(killed / "checkpoint.pt")
+        except ValueError:  # mid-replace: read it again
+            state = None
+        if state is not None and state["learner"]["iteration"] >= 2:
+            process.send_signal(signal.SIGKILL)
+            break
+        time.sleep(0.05)
+    process.wait(timeout=60)
+    assert process.returncode == -signal.SIGKILL, "the run ended before it could be killed"
+    assert not (killed / "summary.json").exists()
+    resumed = subprocess.run(
+        [sys.executable, "-m", "trainers.active_reward", f"run_dir={killed}", "resume=true", "progress=false"],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert resumed.returncode == 0, resumed.stderr
+    history = [json.loads((d / "history.json").read_text())["learner"] for d in (tmp_path / "straight", killed)]
+    assert history[0] == history[1]
+    summaries = [json.loads((d / "summary.json").read_text()) for d in (tmp_path / "straight", killed)]
+    assert summaries[0]["model"] == summaries[1]["model"] == model[0].split("=")[1]
+    assert summaries[0]["experiment"] == summaries[1]["experiment"]
+    assert summaries[0] == summaries[1]
