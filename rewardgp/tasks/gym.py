@@ -213,8 +213,9 @@ class GymTask(EpisodicTask):
             environment's defaults (:data:`ENV_DEFAULTS`) or :func:`generic_outcomes`.
         outcome_names: The ``d`` names (``None``: the defaults' names, or ``o0 ...`` for your
             own function, whose ``d`` is then found by running one episode).
-        context: ``initial observation -> c`` context values on a unit scale, or ``None``
-            for the environment's default (with ``outcome_features`` given too: none).
+        context: ``initial observation -> c`` context values on a unit scale (observations
+            are flattened to ``O`` numbers), or ``None`` for the environment's default (none
+            for an environment without defaults).
         context_names: The ``c`` names of the context values.
         initial_std: The initial upper-level policy's standard deviation of each parameter
             (``None``: the environment's default, else 0.5).
@@ -260,6 +261,7 @@ class GymTask(EpisodicTask):
         self.num_envs = as_int("num_envs", num_envs, minimum=1)
         self.dtype = dtype
         self.device = torch.device(device) if device is not None else torch.device("cpu")
+        self.horizon: int | None = None  # the probe is made with the environment's own time limit
 
         probe = self._make()
         try:
@@ -300,8 +302,7 @@ class GymTask(EpisodicTask):
         self.initial_std = as_real("initial_std", std, minimum=0.0, exclusive_minimum=True)
         self._basis = _normalised_basis(self.horizon, self.num_basis)
 
-        own_outcomes = outcome_features is not None
-        if own_outcomes:
+        if outcome_features is not None:
             self._outcome_fn = outcome_features
             names = None if outcome_names is None else tuple(outcome_names)
         elif defaults is not None:
@@ -312,7 +313,7 @@ class GymTask(EpisodicTask):
         if context is not None:
             self._context_fn = context
             self._context_names = tuple(context_names) if context_names is not None else None
-        elif defaults is not None and not own_outcomes:
+        elif defaults is not None:
             self._context_fn, self._context_names = defaults.context, defaults.context_names
         else:
             self._context_fn, self._context_names = None, ()
@@ -354,9 +355,8 @@ class GymTask(EpisodicTask):
 
         options = {**self.env_options, **kwargs}
         if isinstance(self.env, str):
-            horizon = getattr(self, "horizon", None)
-            if horizon is not None:
-                options.setdefault("max_episode_steps", horizon)
+            if self.horizon is not None:
+                options.setdefault("max_episode_steps", self.horizon)
             return gymnasium.make(self.env, **options)
         made = self.env(**options)
         if not isinstance(made, gymnasium.Env):

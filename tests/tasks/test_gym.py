@@ -173,6 +173,8 @@ def test_an_environment_without_defaults_and_your_own_outcomes(generator):
     assert rollouts.outcomes.shape == (4, 3)
     assert torch.equal(rollouts.outcomes[:, 1], own.true_reward(rollouts))
     assert torch.allclose(own.context_features(rollouts.contexts)[:, 1], rollouts.paths[:, 0, 1] / 0.01)
+    # your outcomes on a known environment keep its context (Reacher: the target)
+    assert GymTask("Reacher-v5", outcome_features=lambda ep: [ep.rewards.sum()], num_envs=1).context_dim == 3
 
 
 def test_errors_at_the_boundary(reacher, generator):
