@@ -6,10 +6,19 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 THREADS ?= 1
+# imitation and seals, the peers the tabular IRL tests compare with (tests/irl/_imitation_peer.py),
+# installed apart: imitation 1.0.1 needs gymnasium 0.29 and stable-baselines3 2.2, the project
+# gymnasium 1.4. Their pure-Python packages go, without dependencies, into a folder that only those
+# tests put on a subprocess's path (numpy, torch, scipy and matplotlib come from $(VENV)). The pins
+# live here, not in constraints.txt, whose gymnasium==1.4.0 they would contradict.
+PEER := $(VENV)/imitation-test
+PEER_STAMP := $(PEER)/.installed
+PEER_PACKAGES := imitation==1.0.1 seals==0.2.1 stable-baselines3==2.2.1 gymnasium==0.29.1 pandas==2.3.3 \
+	python-dateutil==2.9.0.post0 six==1.17.0 pytz==2026.6 tzdata==2026.6
 
 .PHONY: install test lint format demo benchmarks clean
 
-install: $(STAMP)
+install: $(STAMP) $(PEER_STAMP)
 
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -17,6 +26,11 @@ $(STAMP): pyproject.toml constraints.txt
 	$(PY) -m pip install --quiet torch==2.13.0
 	$(PY) -m pip install --quiet -c constraints.txt -e '.[dev]'
 	touch $(STAMP)
+
+$(PEER_STAMP): Makefile | $(STAMP)
+	rm -rf $(PEER)
+	$(PY) -m pip install --quiet --no-deps --target $(PEER) $(PEER_PACKAGES)
+	touch $(PEER_STAMP)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
@@ -26,7 +40,7 @@ format: $(STAMP)
 	$(VENV)/bin/ruff check --fix .
 	$(VENV)/bin/ruff format .
 
-test: lint
+test: lint $(PEER_STAMP)
 	OMP_NUM_THREADS=$(THREADS) MKL_NUM_THREADS=$(THREADS) MUJOCO_GL=egl $(PY) -m pytest
 
 demo: $(STAMP)

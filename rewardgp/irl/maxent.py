@@ -16,25 +16,31 @@ changes no soft-optimal policy, so it would only add a flat direction and is lef
 
 The finite-horizon variant on a discretised continuous task (:func:`discretized_maxent`) is the
 tabular baseline of continuous IOC (Levine and Koltun 2012, section 7).
+
+The finite-horizon maximum causal entropy learner (:func:`mce_irl`, Ziebart 2010, chapters 9-10) is
+the counterpart of imitation's ``MCEIRL``: it matches the demonstrations' discounted state
+occupancy ``sum_{t<T} gamma^t D_t`` (given, or counted from demonstrations), by L-BFGS on the
+convex dual instead of imitation's Adam steps. Its rows are ``D_0..D_{T-1}``, imitation's
+``D_0..D_T``: :mod:`rewardgp.irl.imitation_compat` states the correspondence.
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
 import torch
 from torch import Tensor
 
-from rewardgp._checks import as_tensor, check_finite
+from rewardgp._checks import as_int, as_tensor, check_finite, check_like
 from rewardgp._progress import progress as _progress
 from rewardgp.irl._report import ObjectiveReport
 from rewardgp.irl.demonstrations import Demonstration
 from rewardgp.irl.ioc.data import ControlTask, Trajectories
 from rewardgp.irl.mdp import TabularMDP
-from rewardgp.irl.soft_vi import soft_value_iteration, soft_value_iteration_finite
+from rewardgp.irl.soft_vi import soft_value_iteration, soft_value_iteration_finite, state_visitation_finite
 from rewardgp.optim import OptimizeResult, minimize
 
 
@@ -151,6 +157,278 @@ def maxent_irl(
         log_likelihood=-(result.value - 0.5 * l2 * float((weights * weights).sum())),
         optimization=result,
     )
+
+
+#: Relative error allowed in an occupancy's total (see :func:`check_occupancy`).
+OCCUPANCY_RTOL = 1e-6
+
+
+@dataclass(frozen=True)
+class MCEIRLResult:
+    """A fitted finite-horizon maximum causal entropy IRL reward and the occupancies it gives.
+
+    Attributes:
+        weights: ``d`` reward weights ``w``.
+        reward: ``S`` learned state reward ``F w``.
+        policy: ``T x S x A`` the soft-optimal time-varying policy ``pi_t(a | s)`` for it.
+        visitation: ``T x S`` its state distributions ``D_t``, ``t = 0..T-1``.
+        occupancy: ``S`` its discounted occupancy ``sum_{t<T} gamma^t D_t``.
+        target: ``S`` the occupancy that was matched (given or from the demonstrations).
+        dual: The dual ``d_0 . V_0(r) - r . target`` at the optimum (without the L2 term); for
+            deterministic dynamics and demonstration input, minus the mean log-probability of
+            the demonstrated trajectories.
+        optimization: What the optimiser reported.
+    """
+
+    weights: Tensor
+    reward: Tensor
+    policy: Tensor
+    visitation: Tensor
+    occupancy: Tensor
+    target: Tensor
+    dual: float
+    optimization: OptimizeResult
+
+    def reward_for(self, features: Tensor) -> Tensor:
+        """The learned reward on other states: ``S' x d`` features -> ``S'``."""
+        features = check_features(features, like=self.weights, num_features=self.weights.shape[0])
+        return features @ self.weights
+
+
+class CausalEntropyDual:
+    """The dual of finite-horizon maximum causal entropy as a function of a state reward.
+
+    ``g(r) = d_0 . V_0(r) - r . mu`` with ``V_0`` the soft value at ``t = 0`` over the horizon
+    (:func:`~rewardgp.irl.soft_vi.soft_value_iteration_finite`, ``V_T = 0``) and ``mu`` the
+    target discounted occupancy. It is convex, and its gradient is
+    ``sum_{t<T} gamma^t D_t - mu``, the learner's occupancy minus the target (Ziebart 2010,
+    chapter 9; the quantity imitation's ``MCEIRL`` steps along), here by autograd through the
+    sweeps' adjoint.
+
+    Args:
+        mdp: The MDP (any discount in ``[0, 1]``).
+        target: ``S`` discounted occupancy ``mu``.
+        horizon: ``T``.
+    """
+
+    def __init__(self, mdp: TabularMDP, target: Tensor, *, horizon: int) -> None:
+        self.mdp = mdp
+        self.horizon = as_int("horizon", horizon, minimum=1)
+        self.target = check_occupancy(mdp, target, horizon=self.horizon)
+
+    def __call__(self, reward: Tensor) -> Tensor:
+        """``reward`` ``S`` -> the scalar dual, differentiable in ``reward``."""
+        solution = soft_value_iteration_finite(self.mdp, reward, horizon=self.horizon)
+        return self.mdp.initial @ solution.values[0] - reward @ self.target
+
+
+def mce_irl(
+    mdp: TabularMDP,
+    features: Tensor,
+    demonstrations: Demonstration | Sequence[Demonstration] | Tensor,
+    *,
+    horizon: int,
+    l2: float = 0.0,
+    init: Tensor | None = None,
+    max_iter: int = 500,
+    tolerance_grad: float = 1e-9,
+    progress: bool | None = None,
+    callback: Callable[[int, float], None] | None = None,
+) -> MCEIRLResult:
+    """Finite-horizon maximum causal entropy IRL (Ziebart 2010, chapters 9-10): imitation's ``MCEIRL``.
+
+    Finds ``w`` whose soft-optimal time-varying policy for ``r = F w`` over ``T`` steps visits
+    states, discounted by the MDP's ``gamma``, as the demonstrations did: ``F^T (D - mu) = 0``
+    with ``D = sum_{t<T} gamma^t D_t`` from the MDP's initial distribution. It minimises the
+    convex :class:`CausalEntropyDual` (plus ``l2/2 ||w||^2``) by the shared L-BFGS; where the
+    features let ``F^T mu`` be matched, the learned occupancy matches it in feature space.
+
+    The discount is the MDP's (``TabularMDP.from_model(..., discount=...)``): imitation's
+    ``MCEIRL(discount=...)``. The occupancy counts ``D_0..D_{T-1}``, the states actions are
+    taken in; imitation's counts ``D_0..D_T`` (see :mod:`rewardgp.irl.imitation_compat`).
+
+    Args:
+        mdp: The MDP, ``discount`` in ``[0, 1]``.
+        features: ``S x d`` state features (one-hot states, seals' observation matrix, ...).
+        demonstrations: What to match, one of:
+
+            - a :class:`Demonstration` (``N x T`` states; actions are not needed for a state
+              reward) or a sequence of them of different lengths, each ``<= horizon``
+              (:meth:`Demonstration.from_ragged_trajectories`): ``D_t`` is estimated by the
+              trajectories that reach step ``t``, and every step must be reached by one;
+            - a ``T x S`` tensor of state distributions ``D_t``, ``t = 0..T-1``, discounted here;
+            - an ``S`` tensor, the discounted occupancy ``sum_{t<T} gamma^t D_t`` itself.
+
+            Occupancies must sum to ``sum_{t<T} gamma^t`` (``T`` undiscounted); imitation's
+            ``T + 1`` rows are refused with how to convert them.
+        horizon: ``T``, the number of actions per trajectory.
+        l2: Weight of an optional ``l2/2 ||w||^2`` penalty.
+        init: ``d`` starting weights; zeros by default.
+        max_iter: L-BFGS iterations.
+        tolerance_grad: L-BFGS stops when every entry of ``F^T (D - mu) + l2 w`` is below this
+            (with one-hot features: the largest occupancy error, imitation's ``linf_eps``), or
+            when a step no longer changes the dual in its dtype (at about 1e-8 in float64).
+        progress: Show progress, one step per objective evaluation (``None``: unless
+            ``REWARDGP_PROGRESS=0``).
+        callback: Called as ``callback(evaluation, value)`` at every objective evaluation with
+            the maximised ``-(dual + l2/2 ||w||^2)``, as in :func:`maxent_irl`.
+
+    Returns:
+        An :class:`MCEIRLResult` with the learned reward, its policy and occupancies.
+
+    Raises:
+        ValueError: For bad input, and when the dual has no minimum (a target that no policy
+            reaches from the MDP's initial distribution, with ``l2 = 0``).
+    """
+    horizon = as_int("horizon", horizon, minimum=1)
+    features = check_features(features, like=mdp.probabilities, num_states=mdp.num_states)
+    if not l2 >= 0:
+        raise ValueError(f"l2 must be >= 0; got {l2}")
+    if isinstance(demonstrations, Tensor):
+        target = check_occupancy(mdp, demonstrations, horizon=horizon)
+    else:
+        target = discounted_occupancy(demonstrated_visitation(mdp, demonstrations, horizon=horizon), mdp.discount)
+    dual = CausalEntropyDual(mdp, target, horizon=horizon)
+    w0 = torch.zeros(features.shape[1], dtype=mdp.dtype, device=mdp.device) if init is None else init
+    w0 = as_tensor("init", w0, ndim=1)
+    if w0.shape[0] != features.shape[1]:
+        raise ValueError(f"init must have {features.shape[1]} entries (one per feature); got {w0.shape[0]}")
+
+    def objective(params: dict[str, Tensor]) -> Tensor:
+        w = params["weights"]
+        value = dual(features @ w) + 0.5 * l2 * (w * w).sum()
+        if not torch.isfinite(value):
+            raise ValueError(
+                "the MCE IRL dual has no minimum (the weights grew until the soft values overflowed): no reward "
+                "F w makes the occupancy match the target, which some policy would have to reach from the "
+                "MDP's initial distribution; check that the demonstrations start where mdp.initial does and "
+                "use the MDP's dynamics, or pass l2 > 0"
+            )
+        return value
+
+    with _progress(desc="MCE IRL", enabled=progress, unit="eval") as bar:
+        result = minimize(
+            ObjectiveReport(bar, callback).wrap(objective),
+            {"weights": w0},
+            max_iter=max_iter,
+            tolerance_grad=tolerance_grad,
+            # The dual rounds at eps |V_0|, which a change-based stop mistakes for convergence with
+            # the occupancy still 1e-7 off: stop on the gradient, or when a step changes nothing.
+            tolerance_change=0.0,
+        )
+    weights = result.params["weights"]
+    reward = features @ weights
+    with torch.no_grad():
+        solution = soft_value_iteration_finite(mdp, reward, horizon=horizon)
+        visitation = state_visitation_finite(mdp, solution, horizon=horizon)
+    return MCEIRLResult(
+        weights=weights,
+        reward=reward,
+        policy=solution.policy,
+        visitation=visitation,
+        occupancy=discounted_occupancy(visitation, mdp.discount),
+        target=target,
+        dual=result.value - 0.5 * l2 * float((weights * weights).sum()),
+        optimization=result,
+    )
+
+
+def discounted_occupancy(visitation: Tensor, discount: float) -> Tensor:
+    """``sum_t gamma^t D_t``: ``... x T x S`` state distributions in, ``... x S`` out."""
+    visitation = as_tensor("visitation", visitation)
+    if visitation.dim() < 2:
+        raise ValueError(f"visitation must have shape ... x T x S; got {tuple(visitation.shape)}")
+    steps = torch.arange(visitation.shape[-2], dtype=visitation.dtype, device=visitation.device)
+    return (float(discount) ** steps) @ visitation
+
+
+def demonstrated_visitation(
+    mdp: TabularMDP, demonstrations: Demonstration | Sequence[Demonstration], *, horizon: int
+) -> Tensor:
+    """``T x S`` empirical state distributions: row ``t`` counts the states at step ``t`` of the
+    trajectories that reach ``t``, divided by their number.
+
+    Args:
+        mdp: The MDP the states belong to.
+        demonstrations: One :class:`Demonstration` or several (of different lengths, each at
+            most ``horizon`` steps), together reaching every step ``t < horizon``.
+        horizon: ``T``.
+    """
+    horizon = as_int("horizon", horizon, minimum=1)
+    groups = [demonstrations] if isinstance(demonstrations, Demonstration) else list(demonstrations)
+    if not groups or not all(isinstance(group, Demonstration) for group in groups):
+        raise ValueError(
+            "demonstrations must be a Demonstration, a non-empty sequence of them, or an occupancy tensor; got "
+            f"{type(demonstrations).__name__}"
+        )
+    counts = torch.zeros(horizon, mdp.num_states, dtype=mdp.dtype, device=mdp.device)
+    reached = torch.zeros(horizon, dtype=mdp.dtype, device=mdp.device)
+    for group in groups:
+        group.check(mdp)
+        if group.horizon > horizon:
+            raise ValueError(
+                f"demonstrations have {group.horizon} steps, more than the horizon {horizon}; keep their first "
+                f"{horizon}: Demonstration(states[:, :{horizon}], actions[:, :{horizon}])"
+            )
+        steps = torch.arange(group.horizon, device=mdp.device).expand(group.num_trajectories, -1)
+        states = group.states.to(mdp.device)
+        counts.index_put_((steps.reshape(-1), states.reshape(-1)), counts.new_ones(states.numel()), accumulate=True)
+        reached[: group.horizon] += group.num_trajectories
+    if not bool((reached > 0).all()):
+        first = int((reached == 0).nonzero()[0])
+        raise ValueError(
+            f"demonstrations must reach every step of the horizon {horizon}; none reaches step {first} "
+            "(pass horizon equal to the longest demonstration)"
+        )
+    return counts / reached.unsqueeze(-1)
+
+
+def check_occupancy(mdp: TabularMDP, occupancy: object, *, horizon: int) -> Tensor:
+    """Validate an occupancy for a horizon-``T`` learner; return it as the ``S`` discounted sum.
+
+    Accepts ``T x S`` state distributions (discounted here) or the ``S`` discounted sum,
+    non-negative, summing to ``sum_{t<T} gamma^t`` times the initial distribution's total.
+    imitation's ``T + 1`` rows (and its ``Dcum``, summing to ``sum_{t<=T} gamma^t``) are refused
+    with the conversion.
+    """
+    occupancy = as_tensor("occupancy", occupancy, ndim=(1, 2))
+    check_like("occupancy", occupancy, mdp.probabilities, "the MDP")
+    check_finite("occupancy", occupancy)
+    if occupancy.shape[-1] != mdp.num_states:
+        raise ValueError(f"occupancy must have {mdp.num_states} columns (one per state); got {occupancy.shape[-1]}")
+    gamma = mdp.discount
+    if occupancy.dim() == 2:
+        if occupancy.shape[0] == horizon + 1:
+            raise ValueError(
+                f"occupancy has T + 1 = {horizon + 1} rows, imitation's convention (D_0..D_T from "
+                f"mce_occupancy_measures); the learner counts the T = {horizon} states actions are taken in: "
+                f"pass D[:{horizon}]"
+            )
+        if occupancy.shape[0] != horizon:
+            raise ValueError(f"occupancy must have T = {horizon} rows (D_0..D_T-1); got {occupancy.shape[0]}")
+        occupancy = discounted_occupancy(occupancy, gamma)
+    if (occupancy < 0).any():
+        index = int((occupancy < 0).nonzero()[0])
+        raise ValueError(f"occupancy must be non-negative; got {occupancy[index].item()} at state {index}")
+    mass = float(mdp.initial.sum())
+    expected = mass * sum(gamma**t for t in range(horizon))
+    total = float(occupancy.sum())
+    # Loose enough for occupancies computed in float32 (a seals matrix as it is), far tighter than
+    # the 1/T by which imitation's T + 1 rows overshoot.
+    slack = max(OCCUPANCY_RTOL, 1024 * torch.finfo(mdp.dtype).eps) * expected
+    if not abs(total - expected) <= slack:
+        imitation = expected + mass * gamma**horizon
+        hint = ""
+        if abs(total - imitation) <= slack:
+            hint = (
+                f": it sums as imitation's Dcum, which also counts D_T, the state after the last action; subtract "
+                f"gamma^T D_T (D[{horizon}] of mce_occupancy_measures) or pass D[:{horizon}]"
+            )
+        raise ValueError(
+            f"occupancy must sum to sum_(t<T) gamma^t = {expected:.10g} for T = {horizon}, gamma = {gamma:g}; "
+            f"got {total:.10g}{hint}"
+        )
+    return occupancy
 
 
 def check_features(
