@@ -5,7 +5,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 #: A repository path as the code cites it: a top-level folder, then a file with an extension.
-CITED = re.compile(r"\b((?:rewardgp|trainers|benchmarks|tests|notebooks|docs)/[\w./-]*\w\.(?:py|ipynb|json|txt|png|md))\b")
+CITED = re.compile(
+    r"\b((?:rewardgp|trainers|benchmarks|tests|notebooks|docs)/[\w./-]*\w\.(?:py|ipynb|json|txt|png|md))\b"
+)
 #: Placeholders that name a family of files, not one file.
 TEMPLATE = re.compile(r"[A-Z]{3,}")
 

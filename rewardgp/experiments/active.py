@@ -285,7 +285,7 @@ def _log_marginal_likelihood(model: RewardGP) -> float:
 def _log_questions(logger: RunLogger, learner: ActiveRewardLearner, first: int, true_return: float) -> None:
     """Per question: the nominee's sigma/sigma_n (what the lambda rule decided on), its outcome."""
     for number, rating in enumerate(learner.ratings[first:], start=first + 1):
-        outcome = learner.library.outcomes[learner.library.index_of(rating.rollout_id)]
+        outcome = torch.as_tensor(rating.outcome)
         names = getattr(learner.task, "outcome_names", None) or [f"o{i}" for i in range(outcome.numel())]
         logger.scalars(
             {
