@@ -6,6 +6,7 @@
     python -m trainers.asktell SESSION_DIR tell REQUEST.json   # {"batch_id", "outcomes", "recordings"?, "paths"?}
     python -m trainers.asktell SESSION_DIR questions           # the questions the loop waits on
     python -m trainers.asktell SESSION_DIR answer REQUEST.json # {"query_id", "value"} or {"query_id", "skip": true}
+    python -m trainers.asktell SESSION_DIR web [REQUEST.json]  # a person answers on the web page: {"port": 8765}
     python -m trainers.asktell SESSION_DIR serve [CONFIG.json] # one process: a request per stdin line
 
 A request is a JSON file, or ``-`` for standard input. Every reply is one line of JSON on
@@ -93,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
     """The command line; returns the exit status."""
     parser = argparse.ArgumentParser(prog="python -m trainers.asktell", description=__doc__.split("\n\n")[0])
     parser.add_argument("session_dir", help="the session directory")
-    parser.add_argument("command", choices=("new", "status", "ask", "tell", "questions", "answer", "serve"))
+    parser.add_argument("command", choices=("new", "status", "ask", "tell", "questions", "answer", "web", "serve"))
     parser.add_argument("request", nargs="?", help="a JSON file, or - for standard input")
     parser.add_argument("--threads", type=int, default=1, help="torch's thread count (default 1)")
     args = parser.parse_args(argv)

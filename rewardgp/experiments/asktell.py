@@ -53,22 +53,26 @@ import math
 import mimetypes
 import os
 import shutil
+import sys
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import Tensor
 
 from rewardgp._checks import as_tensor, check_finite
 from rewardgp.active import ActiveConfig, ActiveRewardLearner, IterationStats
-from rewardgp.experiments.rundir import RunDirectory, RunDirectoryError, check_binding, read_binding
+from rewardgp.experiments.rundir import SETTINGS, RunDirectory, RunDirectoryError, check_binding, read_binding
 from rewardgp.logging import atomic_save, load_checkpoint
 from rewardgp.policy import LinearGaussianPolicy
 from rewardgp.raters.feedback import Query
 from rewardgp.raters.store import QueryClosedError, RatingStore, StoreMismatchError
 from rewardgp.tasks.base import EpisodicTask, Rollouts
+
+if TYPE_CHECKING:
+    from rewardgp.raters.web import WebRater
 
 CHECKPOINT = "checkpoint.pt"
 STORE = "ratings.sqlite"
@@ -85,7 +89,8 @@ class SessionError(ValueError):
 # ---------------------------------------------------------------------- context features
 def affine_features(contexts: Tensor) -> Tensor:
     """``n x (1 + c)`` features ``(1, s)`` of ``n x c`` contexts."""
-    return torch.cat([torch.ones_like(contexts[:, :1]), contexts], dim=-1)
+    ones = torch.ones(contexts.shape[0], 1, dtype=contexts.dtype, device=contexts.device)
+    return torch.cat([ones, contexts], dim=-1)
 
 
 def given_features(contexts: Tensor) -> Tensor:
@@ -254,6 +259,20 @@ def _required(f: Any) -> bool:
     from dataclasses import MISSING
 
     return f.default is MISSING and f.default_factory is MISSING
+
+
+def _float64(name: str, value: Any, *, ndim: int | tuple[int, ...]) -> Tensor:
+    """``value`` as a float64 tensor: a tensor upcast (exactly), anything else read as float64 (lists
+    read as float32 first would lose the robot's digits)."""
+    if not isinstance(value, Tensor):
+        try:
+            value = torch.as_tensor(value, dtype=torch.float64)
+        except (TypeError, ValueError, RuntimeError) as err:
+            raise ValueError(f"{name} must be a tensor of numbers; got {type(value).__name__}") from err
+    value = as_tensor(name, value, ndim=ndim)
+    if value.is_complex() or value.dtype == torch.bool:
+        raise ValueError(f"{name} must hold real numbers; got {value.dtype}")
+    return value.to(torch.float64)
 
 
 def _vector(name: str, value: Any) -> Tensor:
@@ -499,14 +518,17 @@ class AskTellSession:
         self._directory = RunDirectory(self.path).__enter__()
         self.store: RatingStore | None = None
         try:
-            check_binding(self._directory, config.bound())
+            state = load_checkpoint(self.path / CHECKPOINT)
+            done = 0 if state is None else int(state.get("learner", {}).get("iteration", 0))
+            if done > config.iterations:  # before the binding records the smaller plan
+                raise RunDirectoryError(f"iterations={config.iterations} is below the {done} this session has done")
+            check_binding(self._directory, config.bound(), settings={"iterations": config.iterations})
             self.store = RatingStore(self.path / STORE)
             self._open_store()
             self.task = RemoteTask(config)
             self.learner = ActiveRewardLearner(
                 self.task, _Unanswered(), config.loop, seed=config.seed, store=self.store
             )
-            state = load_checkpoint(self.path / CHECKPOINT)
             if state is None:
                 if not self.store.is_empty():
                     raise RunDirectoryError(
@@ -516,10 +538,6 @@ class AskTellSession:
                 state = {"learner": self.learner.state_dict(), "history": [], "pending": None}
             self._state = copy.deepcopy(state)
             self._restore()
-            if self.iteration > config.iterations:
-                raise RunDirectoryError(
-                    f"iterations={config.iterations} is below the {self.iteration} this session has done"
-                )
             if self._told() and not self.store.queries(status="open"):
                 self._advance()  # stopped after an answer, before the loop went on: go on now
         except BaseException:
@@ -540,9 +558,8 @@ class AskTellSession:
         bound = read_binding(path)
         if bound is None:
             raise RunDirectoryError(f"{path} is not an ask/tell session (no experiment.json): start one with a config")
-        with RatingStore(Path(path) / STORE) as store:
-            planned = store.get_meta("iterations")
-        return cls(path, AskTellConfig.from_json({**bound, "iterations": iterations or planned}))
+        settings = bound.pop(SETTINGS, {})
+        return cls(path, AskTellConfig.from_json({**bound, "iterations": iterations or settings["iterations"]}))
 
     def _open_store(self) -> None:
         store, config = self.store, self.config
@@ -693,7 +710,7 @@ class AskTellSession:
         return learner.propose(contexts)
 
     def _check_contexts(self, contexts: Any) -> Tensor:
-        contexts = as_tensor("contexts", contexts, ndim=2).to(torch.float64)
+        contexts = _float64("contexts", contexts, ndim=2)
         if contexts.shape[1] != self.config.context_dim:
             raise ValueError(
                 f"contexts must be n x context_dim = n x {self.config.context_dim}; got {tuple(contexts.shape)}"
@@ -747,12 +764,12 @@ class AskTellSession:
         if isinstance(batch_id, bool) or not isinstance(batch_id, int) or batch_id != pending.batch_id:
             raise SessionError(f"batch {batch_id!r} is not the one waiting for outcomes; batch {pending.batch_id} is")
         n, d = len(pending), self.config.outcome_dim
-        outcomes = as_tensor("outcomes", outcomes, ndim=2).to(torch.float64)
+        outcomes = _float64("outcomes", outcomes, ndim=2)
         if tuple(outcomes.shape) != (n, d):
             raise ValueError(f"outcomes must be n x d = {n} x {d} (the batch's rollouts); got {tuple(outcomes.shape)}")
         check_finite("outcomes", outcomes)
         if paths is not None:
-            paths = as_tensor("paths", paths, ndim=3).to(torch.float64)
+            paths = _float64("paths", paths, ndim=3)
             if paths.shape[0] != n:
                 raise ValueError(f"paths must be n x T x k with n = {n}; got {tuple(paths.shape)}")
             check_finite("paths", paths)
@@ -891,10 +908,9 @@ class AskTellSession:
     def answer_with(self, rater: Any) -> Progress:
         """Let ``rater`` answer every question of the told batch, to its policy update.
 
-        A programmed rater (``rate(rollouts) -> ratings``), the terminal or the web rater
-        (:class:`~rewardgp.raters.web.WebRater`, which shows each rollout's recorded GIF when
-        it has a ``render``: the recording is found in the store first and ``render`` only
-        called for a rollout without one), asked through the store as in a run.
+        A programmed rater (``rate(rollouts) -> ratings``), the terminal, or the web page
+        (:meth:`web_rater`, which shows the robot's recordings), asked through the store as in
+        a run: every answer is committed before the learner uses it.
 
         Returns:
             The update's :class:`Progress` (no questions left).
@@ -910,6 +926,35 @@ class AskTellSession:
         except BaseException:
             self._restore()
             raise
+
+    def web_rater(self, **options: Any) -> WebRater:
+        """A web rater for this session's questions, for :meth:`answer_with`: the page shows each
+        rollout's recording (the GIF the robot told; "no recording" for a rollout without one),
+        its outcome features by name and the session's scale (0 .. 10 without one). The page
+        shows GIFs only: a video recording is kept and handed out by :meth:`questions`, but
+        the page, which serves every recording as a GIF, cannot play it.
+
+        Args:
+            **options: :class:`~rewardgp.raters.web.WebRater`'s other arguments (``host``,
+                ``port``, ``allow_remote``, ``token``, ``title``, ``output``, ...).
+        """
+        from rewardgp.raters.web import WebRater
+
+        scale = None if self.config.scale is None else tuple(self.config.scale)
+        return WebRater(scale=scale, outcome_names=self.task.outcome_names, render=self._recording_frames, **options)
+
+    def _recording_frames(self, rollouts: Rollouts, index: int = 0, **_: Any) -> Any:
+        """What the page shows of a rollout without a GIF recording: a "no recording" frame.
+
+        The web rater reads a rollout's recording from the store itself and renders only where
+        there is none.
+        """
+        import numpy as np
+        from PIL import Image, ImageDraw
+
+        image = Image.new("RGB", (240, 60), (235, 235, 235))
+        ImageDraw.Draw(image).text((12, 22), "no recording of this rollout", fill=(90, 90, 90))
+        return np.asarray(image)[None]
 
     # ------------------------------------------------------------------ status
     def status(self) -> Status:
@@ -975,16 +1020,29 @@ def _answer(session: AskTellSession, request: dict[str, Any]) -> dict[str, Any]:
     return session.answer(request["query_id"], request["value"], rater=rater).to_json()
 
 
+def _web(session: AskTellSession, request: dict[str, Any]) -> dict[str, Any]:
+    _request_keys("web", request, (), ("host", "port", "allow_remote", "token", "title"))
+    rater = session.web_rater(output=sys.stderr, **request)  # standard output carries the reply
+    rater.start()
+    try:
+        return session.answer_with(rater).to_json()
+    finally:
+        rater.close(linger_s=1.0)
+
+
 #: The protocol's commands: ``request (a JSON object) -> reply (a JSON object)`` on an open session.
 #: ``status`` -> :class:`Status`; ``ask`` ``{n?, contexts?}`` -> :class:`Batch`; ``tell``
 #: ``{batch_id, outcomes, recordings?, paths?}`` -> :class:`Progress`; ``questions`` ->
-#: ``{phase, questions}``; ``answer`` ``{query_id, value | skip: true, rater?}`` -> :class:`Progress`.
+#: ``{phase, questions}``; ``answer`` ``{query_id, value | skip: true, rater?}`` -> :class:`Progress`;
+#: ``web`` ``{host?, port?, allow_remote?, token?, title?}`` serves the rating page (its address on
+#: standard error) until a person has answered the told batch's questions -> :class:`Progress`.
 COMMANDS: dict[str, Callable[[AskTellSession, dict[str, Any]], dict[str, Any]]] = {
     "status": _status,
     "ask": _ask,
     "tell": _tell,
     "questions": _questions,
     "answer": _answer,
+    "web": _web,
 }
 
 
