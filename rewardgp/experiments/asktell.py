@@ -10,7 +10,8 @@ proposes them and learns from what comes back:
 3. The questions for the person come out (:meth:`AskTellSession.questions`) and their
    answers go in (:meth:`AskTellSession.answer`, :meth:`AskTellSession.skip`), one question
    at a time as the lambda rule decides; or a rater answers them all
-   (:meth:`AskTellSession.answer_with`: a programmed rater, the terminal, the web page).
+   (:meth:`AskTellSession.answer_with`: a programmed rater, the terminal, or the web page of
+   :meth:`AskTellSession.web_rater`, which shows the recording the robot sent).
 4. When the rule asks no more, the REPS update happens by itself and the next batch can be asked.
 
 There is no true reward: nothing is evaluated (evaluate the policy on the robot, e.g. its
