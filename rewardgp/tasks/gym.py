@@ -35,7 +35,7 @@ in ``[0, 1]``):
 
 * ``Reacher`` (v5, 50 steps): primitive; context the target's position ``/ 0.2``; outcomes
   the fingertip-target distance at the end and averaged over the steps (m), and the effort.
-  Its return is ``-T * (mean_distance + 2 * effort)``: a linear function of the outcomes.
+  Its return (v5's default weights) is ``-T * (mean_distance + 2 * effort)``, linear in the outcomes.
 * ``Pusher`` (v5, 100 steps): primitive; context the object's initial position (scaled to
   ``[-1, 1]``); outcomes the object-goal distance at the end and averaged, the averaged
   fingertip-object distance, and the effort.
