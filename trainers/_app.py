@@ -53,12 +53,17 @@ MAX_CHECKED_COMBINATIONS = 512
 
 def _register_resolvers() -> None:
     """Interpolations the trainers' defaults use: ``${rewardgp_label:MODE,ACQUISITION}`` is the
-    acquisition's name in mode ``active``, else the mode (as :attr:`ActiveExperiment.label`)."""
+    acquisition's name in mode ``active``, else the mode (as :attr:`ActiveExperiment.label`);
+    ``${rewardgp_task:TASK,ENV_ID}`` is the task's name, a gymnasium task's environment id."""
     from omegaconf import OmegaConf
 
     if not OmegaConf.has_resolver("rewardgp_label"):
         OmegaConf.register_new_resolver(
             "rewardgp_label", lambda mode, acquisition: acquisition if mode == "active" else mode
+        )
+    if not OmegaConf.has_resolver("rewardgp_task"):  # a gymnasium task is named by its environment
+        OmegaConf.register_new_resolver(
+            "rewardgp_task", lambda task, env_id=None: env_id if task == "gym" and env_id else task
         )
 
 

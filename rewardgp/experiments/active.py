@@ -170,7 +170,7 @@ class ActiveExperiment(ActiveConfig):
 
 def default_run_dir(config: ActiveExperiment) -> str:
     """``runs/active_reward/TASK_ACQUISITION_lTHRESHOLD_sSEED`` (the trainer's default too)."""
-    task = config.task.rsplit(":", 1)[-1]
+    task = config.env_id if config.task == "gym" and config.env_id else config.task.rsplit(":", 1)[-1]
     return f"runs/active_reward/{task}_{config.label}_l{config.threshold}_s{config.seed}"
 
 
