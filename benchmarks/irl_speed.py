@@ -88,7 +88,7 @@ import numpy as np
 import torch
 torch.set_num_threads(1)
 from benchmarks._common import median_time
-from rewardgp.irl.mdp import TabularMDP, random_mdp
+from rewardgp.irl.mdp import TabularMDP, random_mdp, renormalize_rows
 from rewardgp.irl.soft_vi import (soft_value_iteration, soft_value_iteration_finite, state_visitation,
                                   state_visitation_finite)
 
@@ -113,8 +113,8 @@ if path != "-":
     k = order - first[pair]
     succ[s_, a_, k] = torch.from_numpy(z["t"])
     prob[s_, a_, k] = torch.from_numpy(z["p"])
-    prob = prob / prob.sum(-1, keepdim=True)
-    mdp = TabularMDP(succ, prob, 1.0, torch.from_numpy(z["initial"]))
+    # seals' float32 rows, cast to float64: off 1 by float32 rounding, renormalised explicitly.
+    mdp = TabularMDP(succ, renormalize_rows(prob, precision=torch.float32), 1.0, torch.from_numpy(z["initial"]))
     reward = torch.from_numpy(z["reward"])
 else:
     mdp = random_mdp(states, 5, branch_factor=5, discount=1.0, generator=torch.Generator().manual_seed(0))
