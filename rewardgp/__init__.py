@@ -40,7 +40,11 @@ _EXPORTS = {
     "TabularMDP": "rewardgp.irl.mdp",
     "Demonstration": "rewardgp.irl.demonstrations",
     "maxent_irl": "rewardgp.irl.maxent",
+    "mce_irl": "rewardgp.irl.maxent",
     "gpirl": "rewardgp.irl.gpirl",
+    "GymTask": "rewardgp.tasks.gym",
+    "AskTellConfig": "rewardgp.experiments.asktell",
+    "AskTellSession": "rewardgp.experiments.asktell",
 }
 
 __all__ = sorted(_EXPORTS)
