@@ -172,3 +172,21 @@ def test_a_sigkilled_run_with_its_own_model_resumes_to_the_uninterrupted_result(
     assert summaries[0]["model"] == summaries[1]["model"] == model[0].split("=")[1]
     assert summaries[0]["experiment"] == summaries[1]["experiment"]
     assert summaries[0] == summaries[1]
+
+
+def test_a_task_and_a_rater_of_your_own_run_from_the_command_line(tmp_path):
+    from rewardgp.raters.store import RatingStore
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT / "tests")}
+    run_dir = tmp_path / "mine"
+    done = subprocess.run(
+        [sys.executable, "-m", "trainers.active_reward", "task=_toy:ToyTask", "rater=_toy:NoisyRater",
+         "rater_options.seed=3", "oracle=false", *TINY, f"run_dir={run_dir}"],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["task"] == "_toy:ToyTask" and summary["rater"] == "_toy:NoisyRater"
+    assert summary["experiment"]["rater_options"] == {"seed": 3}
+    with RatingStore(run_dir / "ratings.sqlite") as store:
+        assert {r.rater for r in store.ratings()} == {"NoisyRater"} and len(store.ratings()) == summary["queries"]
