@@ -33,6 +33,7 @@ from rewardgp.experiments.rundir import RunDirectory, RunDirectoryError, RunStop
 from rewardgp.logging import RunLogger, atomic_save, load_checkpoint, write_json
 from rewardgp.models import RewardGP
 from rewardgp.raters.store import RatingStore
+from rewardgp.tasks.raw import RawOutcomes
 
 CHECKPOINT = "checkpoint.pt"
 STORE = "ratings.sqlite"
@@ -40,6 +41,9 @@ REWARD_MODEL = "reward_model.pt"
 
 #: Keys that may differ when a run is resumed: how it is run and shown, not what is asked or
 #: how answers are read (``iterations`` may grow, never shrink below what was done).
+#: What the reward model sees of a rollout (:attr:`ActiveExperiment.outcomes`).
+OUTCOMES = ("features", "raw")
+
 UNBOUND_KEYS = frozenset(
     {"iterations", "resume", "progress", "threads", "run_dir", "plot_every", "host", "port", "allow_remote", "token"}
 )
@@ -57,6 +61,9 @@ class ActiveExperiment(ActiveConfig):
         env_id: ``task=gym``: the gymnasium environment (``Reacher-v5``; :mod:`rewardgp.tasks.gym`).
         env_options: ``task=gym``: keyword arguments of ``gymnasium.make``.
         task_options: Keyword arguments of the task's constructor.
+        outcomes: What the reward model sees of a rollout: ``features``, the task's hand-made
+            outcome features, or ``raw``, its raw recording resampled to a fixed length
+            (:class:`~rewardgp.tasks.raw.RawOutcomes`; the task must have ``raw_outcomes``).
         rater: ``expert`` (the programmed noisy expert), ``web`` (you, in a browser),
             ``terminal`` (you, at the terminal), or the import path of your own (called with
             ``task, **rater_options``).
@@ -87,6 +94,7 @@ class ActiveExperiment(ActiveConfig):
     env_id: str | None = None
     env_options: dict[str, Any] = field(default_factory=dict)
     task_options: dict[str, Any] = field(default_factory=dict)
+    outcomes: str = "features"
     rater: str = "expert"
     rater_options: dict[str, Any] = field(default_factory=dict)
     rater_noise: float | None = None
@@ -123,6 +131,8 @@ class ActiveExperiment(ActiveConfig):
             check_env_id(self.env_id)
         elif self.env_id is not None or self.env_options:
             raise ValueError(f"env_id and env_options are for task=gym; got task={self.task!r}")
+        if self.outcomes not in OUTCOMES:
+            raise ValueError(f"outcomes must be one of {OUTCOMES}; got {self.outcomes!r}")
         RATERS.check(self.rater)
         from rewardgp.models.registry import MODELS
 
@@ -162,6 +172,8 @@ class ActiveExperiment(ActiveConfig):
         """What the run directory is bound to: every key that changes what is asked or how
         answers are read, with the starting reward model's content hash."""
         values = {k: v for k, v in asdict(self).items() if k not in UNBOUND_KEYS}
+        if values["outcomes"] == "features":  # the default, as run directories before the key were bound
+            del values["outcomes"]
         if self.reward_model is not None:
             digest = hashlib.sha256(Path(self.reward_model).read_bytes()).hexdigest()
             values["reward_model"] = {"sha256": digest, "path": self.reward_model}
@@ -431,6 +443,8 @@ def run(
         settings = {k: getattr(config, k) for k in ("iterations", "oracle", "plot_every")}
         check_binding(directory, config.bound(), settings=settings)
         task = make_task(config) if task is None else task
+        if config.outcomes == "raw" and not isinstance(task, RawOutcomes):
+            task = RawOutcomes(task)
         own_rater = rater is None  # a rater given is started and closed by its owner
         rater = make_rater(config, task) if own_rater else rater
         if reward_model is None and config.reward_model is not None:

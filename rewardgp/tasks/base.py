@@ -163,3 +163,18 @@ class EpisodicTask(ABC):
     @abstractmethod
     def plot(self, rollouts: Rollouts, *, ax: Any = None) -> Any:
         """A matplotlib ``Figure`` of the rollouts (drawn into ``ax`` when given)."""
+
+    @property
+    def raw_outcome_names(self) -> tuple[str, ...]:
+        """The ``k`` channel names of :meth:`raw_outcomes` (a task with raw outcomes defines them)."""
+        raise NotImplementedError(f"{type(self).__name__} reports no raw outcomes")
+
+    def raw_outcomes(self, rollouts: Rollouts, *, samples: int = 33) -> Tensor:
+        """The rollouts as a raw recording, ``n x L x k``: ``L = samples`` samples evenly spaced
+        over the movement's time (linear resampling, :func:`rewardgp.tasks.raw.resample`) of
+        ``k`` channels (:attr:`raw_outcome_names`), computed from ``rollouts.paths``.
+
+        Optional: a task that has them documents its channels;
+        :class:`~rewardgp.tasks.raw.RawOutcomes` makes them a task's outcomes.
+        """
+        raise NotImplementedError(f"{type(self).__name__} reports no raw outcomes")

@@ -43,6 +43,10 @@ they mean the same for every object, which reward transfer needs; see :data:`OUT
   (how long it stayed in the hand).
 * ``force``: the mean measured pad force during the shake and hold (N).
 
+Raw outcomes (:meth:`GraspTask.raw_outcomes`, ``n x L x 10``, :data:`RAW_OUTCOME_NAMES`): the
+object-in-hand pose, the contact and the pad-force traces, at ``L`` times evenly spaced over
+the recorded span (the whole grasp when ``record_every`` divides its steps).
+
 The hidden true grasp quality (:meth:`GraspTask.grasp_quality`, the programmed expert's
 judgement, 0-10) is computed from the full recorded state (every joint position, both pad
 forces) rather than from ``o``; see its docstring.
@@ -65,6 +69,7 @@ from torch import Tensor
 from rewardgp._checks import as_tensor, check_finite, check_same_length
 from rewardgp.tasks._render import render_positions
 from rewardgp.tasks.base import EpisodicTask, Rollouts
+from rewardgp.tasks.raw import RAW_SAMPLES, resample
 
 OUTCOME_NAMES = ("lift", "slip", "tilt", "offset", "closed", "contact", "force")
 
@@ -86,6 +91,22 @@ PATH_NAMES = (
     "finger_right",
     "touch_left",
     "touch_right",
+)
+
+#: Channels of :meth:`GraspTask.raw_outcomes`: the object's pose in the hand's frame (its
+#: position, m, and its rotation relative to the hand, a unit quaternion ``w x y z`` with
+#: ``w >= 0``), whether both pads touch it (1 or 0) and the two pad forces (N).
+RAW_OUTCOME_NAMES = (
+    "hand_x",
+    "hand_y",
+    "hand_z",
+    "hand_qw",
+    "hand_qx",
+    "hand_qy",
+    "hand_qz",
+    "contact",
+    "force_left",
+    "force_right",
 )
 
 # Gripper geometry (m): pad half sizes (along the pad, thickness, height), the half gap
@@ -616,6 +637,33 @@ class GraspTask(EpisodicTask):
     def _outcomes(self, qpos: np.ndarray, touch: np.ndarray) -> np.ndarray:
         m = self._measures(qpos, touch, self._index["settle"], self._index["lift"], self._index["shake"])
         return np.stack([m[name] for name in OUTCOME_NAMES], axis=-1)
+
+    @property
+    def raw_outcome_names(self) -> tuple[str, ...]:
+        return RAW_OUTCOME_NAMES
+
+    def raw_outcomes(self, rollouts: Rollouts, *, samples: int = RAW_SAMPLES) -> Tensor:
+        """Object-in-hand pose, contact and force traces, ``n x L x 10`` (:data:`RAW_OUTCOME_NAMES`),
+        from ``rollouts.paths`` (every :attr:`record_every` steps), linearly resampled to
+        ``L = samples`` times from the first to the last recorded state.
+
+        The hand's frame is the gripper's (its position and yaw); the object's rotation in it
+        is ``conj(q_yaw) * q_object``, sign-fixed so that ``w >= 0``.
+        """
+        if rollouts.paths is None or rollouts.paths.shape[-1] != len(PATH_NAMES):
+            raise ValueError(f"raw_outcomes needs the rollouts' paths ({len(PATH_NAMES)} columns); got none or others")
+        full = rollouts.paths.detach().cpu().double().numpy()
+        qpos, touch = full[..., :-2], full[..., -2:]
+        local, _ = self._hand_frame(qpos)
+        q = qpos[..., 3:7] / np.linalg.norm(qpos[..., 3:7], axis=-1, keepdims=True)
+        c, s = np.cos(qpos[..., 10] / 2), np.sin(qpos[..., 10] / 2)
+        w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+        relative = np.stack([c * w + s * z, c * x + s * y, c * y - s * x, c * z - s * w], axis=-1)
+        relative = np.where(relative[..., :1] < 0, -relative, relative)
+        contact = (touch.min(axis=-1, keepdims=True) > 0.1).astype(np.float64)
+        raw = np.concatenate([local, relative, contact, touch], axis=-1)
+        as_t = dict(dtype=rollouts.paths.dtype, device=rollouts.paths.device)
+        return resample(torch.as_tensor(raw, **as_t), samples)
 
     # ------------------------------------------------------------------ the expert's judgement
 

@@ -26,6 +26,10 @@ initial state; the other columns are values read from the initial observation by
 (the default for an environment not listed below) ``phi(s) = (1,)`` and the policy is the same
 in every episode, the reset's randomness being noise it must be robust to.
 
+Raw outcomes (:meth:`GymTask.raw_outcomes`, ``n x L x (O + 1)``): the observation sequence
+over the horizon (the last observation held after an episode's end) and whether the episode
+was still running (1, else 0), at ``L`` times evenly spaced from the reset to the horizon.
+
 The hidden true reward (the programmed expert's, and the oracle's) is the environment's
 return: the sum of the rewards of the episode's steps.
 
@@ -62,6 +66,7 @@ from torch import Tensor
 from rewardgp._checks import as_int, as_real, as_tensor, check_finite, check_same_length
 from rewardgp._registry import Registry
 from rewardgp.tasks.base import EpisodicTask, Rollouts
+from rewardgp.tasks.raw import RAW_SAMPLES, resample
 
 #: Reset seeds are drawn from ``[0, SEED_LIMIT)``: every such integer is exact in float32.
 SEED_LIMIT = 2**24
@@ -573,6 +578,22 @@ class GymTask(EpisodicTask):
         if rollouts.paths is None:
             raise ValueError("rollouts must carry paths; got paths=None")
         return self._episode_of_path(rollouts[index].paths[0].detach().cpu().double().numpy())
+
+    @property
+    def raw_outcome_names(self) -> tuple[str, ...]:
+        """``O + 1`` names: ``obs0 ..`` (the flattened observation) and ``alive``."""
+        return (*(f"obs{i}" for i in range(self.observation_dim)), "alive")
+
+    def raw_outcomes(self, rollouts: Rollouts, *, samples: int = RAW_SAMPLES) -> Tensor:
+        """The observation sequence and the alive flag, ``n x L x (O + 1)``, linearly resampled
+        from ``rollouts.paths`` (``horizon + 1`` samples) to ``L = samples`` times from the
+        reset to the horizon, the same for every episode whatever its length."""
+        O, A = self.observation_dim, self.action_dim
+        if rollouts.paths is None or rollouts.paths.shape[1:] != (self.horizon + 1, O + A + 2):
+            raise ValueError(
+                f"rollouts must carry paths of shape n x {self.horizon + 1} x {O + A + 2}; got none or others"
+            )
+        return resample(torch.cat([rollouts.paths[..., :O], rollouts.paths[..., -1:]], dim=-1), samples)
 
     def true_reward(self, rollouts: Rollouts) -> Tensor:
         """``n`` returns: the sum of the environment's rewards over each episode."""

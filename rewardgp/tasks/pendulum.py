@@ -20,6 +20,11 @@ Outcome features ``o`` (``d = 3``): the highest angle reached (``max_t |wrap(q(t
 ``[0, pi]``, rad), the time spent near upright (within ``upright_tolerance`` of it, s) and the
 effort (``int u^2 dt / (max_torque^2 * duration)``, in ``[0, 1]``).
 
+Raw outcomes (:meth:`PendulumTask.raw_outcomes`, ``n x L x 2``, :data:`RAW_OUTCOME_NAMES`): the
+angle ``q(t)`` as simulated (rad, not wrapped: a swing up to the left ends near ``-pi``, to
+the right near ``+pi``) and the applied torque ``u(t)`` (N m), at ``L`` times evenly spaced
+from the start to the end of the episode.
+
 The true reward (the programmed expert's rating of the swing, 0-10 before noise):
 ``R(o) = 10 * (0.4 * (1 - cos(highest)) / 2 + 0.6 * min(upright_time / upright_target, 1)) - 2 * effort``:
 reaching the top is worth 4 points, staying there for ``upright_target`` (0.5 s) 6 more, and
@@ -41,8 +46,10 @@ from torch import Tensor
 from rewardgp._checks import as_tensor, check_finite, check_same_length
 from rewardgp.tasks._render import render_positions
 from rewardgp.tasks.base import EpisodicTask, Rollouts
+from rewardgp.tasks.raw import RAW_SAMPLES, resample
 
 OUTCOME_NAMES = ("highest_angle", "upright_time", "effort")
+RAW_OUTCOME_NAMES = ("angle", "torque")
 REWARD_WEIGHTS = (0.4, 0.6, 2.0)
 
 
@@ -288,6 +295,23 @@ class PendulumTask(EpisodicTask):
         upright_time = near[:, 1:].double().sum(dim=1) * self.timestep
         effort = (u**2).sum(dim=1) * self.timestep / (self.max_torque**2 * self.duration)
         return torch.stack([highest, upright_time, effort], dim=-1)
+
+    @property
+    def raw_outcome_names(self) -> tuple[str, ...]:
+        return RAW_OUTCOME_NAMES
+
+    def raw_outcomes(self, rollouts: Rollouts, *, samples: int = RAW_SAMPLES) -> Tensor:
+        """Angle and torque traces, ``n x L x 2``, linearly resampled from ``rollouts.paths``
+        to ``L = samples`` times from the start to the end of the episode.
+
+        The torque of the last step is held to the end (the recorded path pads it with 0, as
+        no torque acts after the episode), so the trace is the one that was applied.
+        """
+        if rollouts.paths is None or rollouts.paths.shape[1:] != (self.steps + 1, 3):
+            raise ValueError(f"rollouts must carry paths of shape n x {self.steps + 1} x 3; got none or others")
+        q, u = rollouts.paths[..., 0], rollouts.paths[..., 2].clone()
+        u[:, -1] = u[:, -2]
+        return resample(torch.stack([q, u], dim=-1), samples)
 
     def reward_of_outcomes(self, outcomes: Tensor) -> Tensor:
         """The true reward ``R(o)`` of ``n x 3`` outcomes, ``n`` (module docstring)."""

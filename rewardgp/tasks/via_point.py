@@ -21,6 +21,7 @@ from rewardgp.optim import OptimizeResult, minimize
 from rewardgp.tasks.arm import PlanarArm
 from rewardgp.tasks.base import EpisodicTask, Rollouts
 from rewardgp.tasks.dmp import DMP, DMPTrajectory
+from rewardgp.tasks.raw import RAW_SAMPLES, resample
 
 # The arm starts stretched to the right (end effector at about (4.36, 1.35)), must pass a via
 # point above the base and end on the left at the goal. The initial policy's neutral posture
@@ -57,6 +58,10 @@ class ViaPointTask(EpisodicTask):
     initial exploration, their spreads over rollouts are alike (std 0.06 / 0.05 / 0.05). The
     optimum's effort term is mostly the unavoidable cost of moving from start to goal in 1 s
     (``benchmarks/via_point_task.py`` measures all of these).
+
+    Raw outcomes (:meth:`raw_outcomes`, ``n x L x 2``): the end effector's path ``x_ee(t)``
+    (m) at ``L`` times evenly spaced from the start to the end of the movement; with the
+    default ``L = 33`` the via time (0.5 s) is sample 16.
 
     Context features: ``phi(s) = (1, (s - centre) / half_size)`` over the via-point box.
 
@@ -215,6 +220,18 @@ class ViaPointTask(EpisodicTask):
         effort = self.dmp.dt * (trajectory.accelerations[:, :-1] ** 2).sum(dim=(1, 2))
         outcomes = torch.cat([via_offset, goal_offset, effort[:, None]], dim=-1)
         return Rollouts(contexts=contexts, parameters=parameters, outcomes=outcomes, paths=q)
+
+    @property
+    def raw_outcome_names(self) -> tuple[str, ...]:
+        return ("ee_x", "ee_y")
+
+    def raw_outcomes(self, rollouts: Rollouts, *, samples: int = RAW_SAMPLES) -> Tensor:
+        """The end effector's path, ``n x L x 2`` (m): pytorch-kinematics at every recorded
+        posture of ``rollouts.paths`` (``n x T x J``), linearly resampled to ``L = samples``
+        times from the start to the end (differentiable)."""
+        if rollouts.paths is None or rollouts.paths.shape[-1] != self.joints:
+            raise ValueError(f"rollouts must carry paths of {self.joints} joint angles; got none or others")
+        return resample(self.arm.end_effector(rollouts.paths), samples)
 
     def reward_of_outcomes(self, outcomes: Tensor) -> Tensor:
         """The true reward ``R(o)`` of ``n x 5`` outcomes, ``n`` (see the class docstring)."""
