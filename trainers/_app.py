@@ -61,6 +61,8 @@ def _register_resolvers() -> None:
         OmegaConf.register_new_resolver(
             "rewardgp_label", lambda mode, acquisition: acquisition if mode == "active" else mode
         )
+    if not OmegaConf.has_resolver("rewardgp_outcomes"):  # a run on raw outcomes says so
+        OmegaConf.register_new_resolver("rewardgp_outcomes", lambda outcomes: "" if outcomes == "features" else "_raw")
     if not OmegaConf.has_resolver("rewardgp_task"):  # a gymnasium task is named by its environment
         OmegaConf.register_new_resolver(
             "rewardgp_task", lambda task, env_id=None: env_id if task == "gym" and env_id else task

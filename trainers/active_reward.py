@@ -25,7 +25,7 @@ from trainers._app import hydra_main
 #: Hydra's run directory template (the library's default, with interpolations of the swept keys).
 DEFAULTS = {
     "run_dir": "runs/active_reward/${rewardgp_task:${task},${env_id}}_${rewardgp_label:${mode},${acquisition}}"
-    "_l${threshold}_s${seed}"
+    "_l${threshold}_s${seed}${rewardgp_outcomes:${outcomes}}"
 }
 #: What REWARDGP_SMOKE=1 changes: a few short iterations (the README's commands run so in the tests).
 SMOKE = {"iterations": 2, "rollouts_per_iteration": 8, "eval_rollouts": 8, "plot_every": 1, "port": 0}

@@ -183,7 +183,8 @@ class ActiveExperiment(ActiveConfig):
 def default_run_dir(config: ActiveExperiment) -> str:
     """``runs/active_reward/TASK_ACQUISITION_lTHRESHOLD_sSEED`` (the trainer's default too)."""
     task = config.env_id if config.task == "gym" and config.env_id else config.task.rsplit(":", 1)[-1]
-    return f"runs/active_reward/{task}_{config.label}_l{config.threshold}_s{config.seed}"
+    raw = "" if config.outcomes == "features" else "_raw"
+    return f"runs/active_reward/{task}_{config.label}_l{config.threshold}_s{config.seed}{raw}"
 
 
 @dataclass(frozen=True)
