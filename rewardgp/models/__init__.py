@@ -5,6 +5,7 @@ and your own), :func:`build_model` builds one and records its :class:`ModelSpec`
 """
 
 from rewardgp.models.deep_kernel import DeepKernelRewardGP, mlp_feature_extractor
+from rewardgp.models.feedback_gp import FeedbackGP
 from rewardgp.models.gp import Hyperparameters, RewardGP, check_outcomes_and_ratings
 from rewardgp.models.kernels import squared_exponential
 from rewardgp.models.registry import MODELS, ModelFactory, ModelSpec, build_model
@@ -12,6 +13,7 @@ from rewardgp.models.registry import MODELS, ModelFactory, ModelSpec, build_mode
 __all__ = [
     "MODELS",
     "DeepKernelRewardGP",
+    "FeedbackGP",
     "Hyperparameters",
     "ModelFactory",
     "ModelSpec",
