@@ -27,6 +27,7 @@ from botorch.models.transforms.input import InputTransform, Normalize
 from botorch.posteriors.gpytorch import GPyTorchPosterior
 from gpytorch.distributions import MultivariateNormal
 from gpytorch.kernels import Kernel
+from linear_operator.operators import DenseLinearOperator
 from torch import Tensor
 from torch.func import functional_call
 
@@ -540,7 +541,10 @@ class FeedbackGP(Model):
         if observation_noise is not False:
             noise = self.rating_noise**2 if observation_noise is True else observation_noise.squeeze(-1)
             cov = cov + torch.diag_embed(noise * torch.ones_like(mean))
-        posterior = GPyTorchPosterior(MultivariateNormal(mean, 0.5 * (cov + cov.transpose(-1, -2))))
+        # A lazy operator: a dense tensor would be Cholesky-factored now (and at many points
+        # the posterior covariance is PSD only up to rounding; samplers add jitter when they factor).
+        cov = DenseLinearOperator(0.5 * (cov + cov.transpose(-1, -2)))
+        posterior = GPyTorchPosterior(MultivariateNormal(mean, cov))
         if posterior_transform is not None:
             return posterior_transform(posterior)
         return posterior

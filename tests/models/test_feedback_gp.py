@@ -237,3 +237,17 @@ def test_bad_feedback_is_refused_at_the_boundary():
         FeedbackGP(x, comparisons=Comparisons(torch.tensor([[0, 1], [2, 2]])))
     with pytest.raises(ValueError, match="ties must be 2 booleans"):
         FeedbackGP(x, comparisons=Comparisons(torch.tensor([[0, 1], [2, 3]]), ties=torch.tensor([1, 0])))
+
+
+@pytest.mark.filterwarnings("ignore:A not p.d., added jitter")
+def test_posterior_at_many_points_is_lazy_and_samples():
+    """At the training points and their neighbours the covariance is PSD only up to rounding:
+    the posterior is not factored when built, and BoTorch's sampler adds its jitter."""
+    x, f, g = _points(40, d=1, seed=3)
+    model = FeedbackGP(x, comparisons=Comparisons(_comparisons(f, 80, g)))
+    test = torch.cat([x, x + 1e-9])
+    with torch.no_grad():
+        posterior = model.posterior(test)
+        samples = SobolQMCNormalSampler(torch.Size([8]), seed=0)(posterior)
+    assert samples.shape == (8, 80, 1) and bool(torch.isfinite(samples).all())
+    assert float(posterior.variance.min()) > -1e-9
