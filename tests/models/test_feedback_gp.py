@@ -251,3 +251,19 @@ def test_posterior_at_many_points_is_lazy_and_samples():
         samples = SobolQMCNormalSampler(torch.Size([8]), seed=0)(posterior)
     assert samples.shape == (8, 80, 1) and bool(torch.isfinite(samples).all())
     assert float(posterior.variance.min()) > -1e-9
+
+
+def test_censoring_clipped_ratings_beats_taking_them_as_exact():
+    """A third of the ratings are clipped at the top of the scale: read as "at least 1.6" the
+    reward is recovered with half the error of reading them as exactly 1.6."""
+    x, f, g = _points(60)
+    pairs = _comparisons(f, 300, g, noise=0.42)
+    clipped = (f + 0.1 * torch.randn(60, generator=g, dtype=D64)).clamp(0.3, 1.6)
+    assert int((clipped >= 1.6).sum()) >= 15
+    censored = FeedbackGP(
+        x, bounded=BoundedRatings(torch.arange(60), clipped, low=0.3, high=1.6), comparisons=Comparisons(pairs)
+    ).fit()
+    naive = FeedbackGP(x, ratings=Ratings(torch.arange(60), clipped), comparisons=Comparisons(pairs)).fit()
+    with torch.no_grad():
+        errors = [(m.posterior(x).mean.squeeze(-1) - f).pow(2).mean().sqrt() for m in (censored, naive)]
+    assert errors[0] < 0.1 and errors[0] < 0.7 * errors[1], errors
