@@ -44,6 +44,12 @@ from rewardgp.irl.soft_vi import soft_value_iteration, soft_value_iteration_fini
 from rewardgp.optim import OptimizeResult, minimize
 
 
+def linear_reward(weights: Tensor, features: Tensor) -> Tensor:
+    """``F w``: the reward linear in ``d`` weights on ``S x d`` features, checked against them."""
+    features = check_features(features, like=weights, num_features=weights.shape[0])
+    return features @ weights
+
+
 @dataclass(frozen=True)
 class MaxEntResult:
     """A fitted MaxEnt IRL reward.
@@ -62,8 +68,7 @@ class MaxEntResult:
 
     def reward_for(self, features: Tensor) -> Tensor:
         """The learned reward on other states (a transfer world): ``S' x d`` features -> ``S'``."""
-        features = check_features(features, like=self.weights, num_features=self.weights.shape[0])
-        return features @ self.weights
+        return linear_reward(self.weights, features)
 
 
 class SoftLikelihood:
@@ -190,9 +195,8 @@ class MCEIRLResult:
     optimization: OptimizeResult
 
     def reward_for(self, features: Tensor) -> Tensor:
-        """The learned reward on other states: ``S' x d`` features -> ``S'``."""
-        features = check_features(features, like=self.weights, num_features=self.weights.shape[0])
-        return features @ self.weights
+        """The learned reward on other states (a transfer world): ``S' x d`` features -> ``S'``."""
+        return linear_reward(self.weights, features)
 
 
 class CausalEntropyDual:
