@@ -369,14 +369,22 @@ class ActiveRewardLearner:
                 self.model = self.model.with_data(outcomes, ratings)
                 self.model.eval()
         else:
-            self.model = self.model.refit(outcomes, ratings)
+            self.model = self._with_library(self.model).refit(outcomes, ratings)
+
+    def _with_library(self, model: RewardGP) -> RewardGP:
+        """``model``, handed the library's outcomes (rated or not) first if it learns from unrated
+        rollouts too (it has ``observe_unrated(outcomes n x d)``, e.g.
+        :class:`~rewardgp.models.sequence.PretrainedDeepKernelRewardGP`); any other model as it is."""
+        if hasattr(model, "observe_unrated"):
+            model.observe_unrated(self.library.outcomes)
+        return model
 
     def _new_model(self, outcomes: Tensor, ratings: Tensor) -> RewardGP:
         """An unfitted reward model on ``(outcomes, ratings)``: the same construction a resume repeats."""
         if self.reward_model is not None:
-            return self.reward_model.new_like(outcomes, ratings)
+            return self._with_library(self.reward_model.new_like(outcomes, ratings))
         if self.model_factory is not None:
-            return self.model_factory(outcomes, ratings)
+            return self._with_library(self.model_factory(outcomes, ratings))
         return RewardGP(outcomes, ratings, ard=self.config.ard)
 
     def _acquisition(self, candidates: Tensor, weights_fn: Any) -> AcquisitionFunction:
