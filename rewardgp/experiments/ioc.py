@@ -27,6 +27,7 @@ from typing import Any
 import torch
 
 from rewardgp._registry import Registry
+from rewardgp._seeds import ioc_model_stream, ioc_noise_stream, ioc_test_stream, ioc_train_eval_stream, stream
 from rewardgp.irl.ioc import GPReward, IOCResult, IOCReward, LinearReward, StageReward, Trajectories, fit
 from rewardgp.irl.trajopt import RewardLoss, demonstrations, reward_loss
 from rewardgp.logging import RunLogger, write_json
@@ -75,7 +76,9 @@ class IOCExperiment:
         num_inducing: ``reward=gp``: inducing inputs.
         scale_prior_mean: The weak prior on the reward's scale (:class:`rewardgp.irl.ioc.Profile`).
         max_iter: The fit's L-BFGS iterations.
-        seed: Seeds the examples, the inducing inputs and the test starts.
+        seed: Seeds the examples, the control noise, the reward model (inducing inputs) and the
+            evaluation, each from its own stream (:mod:`rewardgp._seeds`): the test starts and the
+            true-optimal test returns depend on the task and the seed only.
         threads: torch's thread count.
         progress: Progress bars (a line every 30 s when stderr is a log file).
         run_dir: Where everything goes.
@@ -154,19 +157,23 @@ def make_reward(cfg: IOCExperiment, task: Any, demos: Trajectories, generator: t
 
 def run_protocol(cfg: IOCExperiment, *, logger: RunLogger | None = None) -> IOCRun:
     """Examples, fit and reward loss for ``cfg`` (module docstring); logs to ``logger``."""
-    generator = torch.Generator().manual_seed(cfg.seed)
     task = make_task(cfg)
     restarts = cfg.trajopt_restarts
+    # Every consumer of randomness has its own stream (rewardgp._seeds): the test starts and every
+    # evaluation depend on the task and the seed only, never on the reward model.
+    test_generator = ioc_test_stream(cfg.seed)
+    test_starts = task.sample_starts(cfg.test_starts, generator=test_generator)
     started = time.perf_counter()
     clean = demonstrations(
-        task, cfg.demos, optimal=cfg.optimal, restarts=restarts, generator=generator, progress=cfg.progress
+        task, cfg.demos, optimal=cfg.optimal, restarts=restarts, generator=stream(cfg.seed), progress=cfg.progress
     )
     demo_seconds = time.perf_counter() - started
     controls = clean.controls
     if cfg.noise > 0:
-        controls = controls + cfg.noise * torch.randn(controls.shape, generator=generator, dtype=controls.dtype)
+        noise = torch.randn(controls.shape, generator=ioc_noise_stream(cfg.seed), dtype=controls.dtype)
+        controls = controls + cfg.noise * noise.to(controls)
     demos = Trajectories(clean.starts, controls)
-    model = make_reward(cfg, task, demos, generator)
+    model = make_reward(cfg, task, demos, ioc_model_stream(cfg.seed))
 
     def log_objective(evaluation: int, value: float) -> None:
         if logger is not None:
@@ -181,12 +188,14 @@ def run_protocol(cfg: IOCExperiment, *, logger: RunLogger | None = None) -> IOCR
         progress=cfg.progress,
         callback=log_objective,
     )
-    test_starts = task.sample_starts(cfg.test_starts, generator=generator)
     started = time.perf_counter()
+    train_generator = ioc_train_eval_stream(cfg.seed)
     train = reward_loss(
-        task, result.reward, demos.starts, restarts=restarts, generator=generator, progress=cfg.progress
+        task, result.reward, demos.starts, restarts=restarts, generator=train_generator, progress=cfg.progress
     )
-    test = reward_loss(task, result.reward, test_starts, restarts=restarts, generator=generator, progress=cfg.progress)
+    test = reward_loss(
+        task, result.reward, test_starts, restarts=restarts, generator=test_generator, progress=cfg.progress
+    )
     loss_seconds = time.perf_counter() - started
 
     summary: dict[str, Any] = {

@@ -45,3 +45,34 @@ def test_config_rejects_unknown_choices():
         IOCExperiment(task="moon")
     with pytest.raises(ValueError, match="optimal"):
         IOCExperiment(optimal="sometimes")
+
+
+def test_test_starts_and_true_optimal_returns_do_not_depend_on_the_reward_model():
+    # The linear and the GP reward consume different random numbers (the GP draws inducing
+    # inputs); both must be scored from the same test starts with the same true-optimal paths.
+    import torch
+
+    from rewardgp.experiments.ioc import run_protocol
+
+    def one(reward):
+        cfg = IOCExperiment(
+            reward=reward,
+            task_options={"horizon": 6},
+            demos=3,
+            test_starts=4,
+            restarts=2,
+            max_iter=10,
+            num_inducing=8,
+            seed=7,
+            progress=False,
+        )
+        return run_protocol(cfg)
+
+    linear, gp = one("linear"), one("gp")
+    assert torch.equal(linear.test.optimal_paths.starts, gp.test.optimal_paths.starts)
+    assert torch.equal(linear.test.optimal_return, gp.test.optimal_return)
+    assert torch.equal(linear.train.optimal_return, gp.train.optimal_return)
+    assert torch.equal(linear.demos.controls, gp.demos.controls)
+    assert linear.summary["optimal_true_return_test"] == gp.summary["optimal_true_return_test"]
+    # ... and the test starts are not the examples' starts.
+    assert not torch.equal(linear.test.optimal_paths.starts[:3], linear.demos.starts)
