@@ -9,6 +9,7 @@ from rewardgp.models.feedback_gp import FeedbackGP
 from rewardgp.models.gp import Hyperparameters, RewardGP, check_outcomes_and_ratings
 from rewardgp.models.kernels import squared_exponential
 from rewardgp.models.registry import MODELS, ModelFactory, ModelSpec, build_model
+from rewardgp.models.sequence import PretrainedSequenceRewardGP, SequenceDeepKernelRewardGP
 
 __all__ = [
     "MODELS",
@@ -17,7 +18,9 @@ __all__ = [
     "Hyperparameters",
     "ModelFactory",
     "ModelSpec",
+    "PretrainedSequenceRewardGP",
     "RewardGP",
+    "SequenceDeepKernelRewardGP",
     "build_model",
     "check_outcomes_and_ratings",
     "mlp_feature_extractor",
