@@ -1,0 +1,438 @@
+"""Rewards learned from raw outcomes, where nobody wrote the features (issue 18).
+
+Sections (run one or all):
+
+- ``offline``: the choice of the extractor and of the guard against overfitting the marginal
+  likelihood, on rollouts of oracle runs of seeds 100-102 (never the loop's seeds): ``m``
+  random rollouts rated by the true reward plus the expert's noise, the model fitted on them,
+  its error (RMSE over the reward's spread) and log predictive density on 400 held-out
+  rollouts of the same library. Plain GP on raw outcomes, a conv or an MLP extractor without a
+  guard, with weight decay, with decay and the leave-one-out checkpoint choice, and pretrained
+  on the library (an autoencoder) before the fit.
+- ``loop``: via-point and grasp (medium box), seeds 10-14, the default loop (UCB, lambda 1.5):
+  the plain GP on hand features (today's default), the plain GP on raw outcomes, the deep
+  kernel on raw outcomes trained on ratings only, and with representation learning on the
+  unrated library. Gap to the oracle closed (mean and worst seed), ratings asked, fit time
+  per refit (wall and process CPU).
+- ``transfer``: the grasp reward learned on the box from raw outcomes starts learning on the
+  other objects with no new ratings, next to the same with hand features.
+
+Usage: ``python -m benchmarks.raw_outcomes --section all --workers 2``. Runs are cached under
+``runs/benchmarks/raw_outcomes`` (resumable); results go to
+``benchmarks/results/raw_outcomes.txt`` and ``.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from benchmarks._common import RESULTS, experiment, machine_text, mean_se, run_tag, set_threads
+from rewardgp.active import ActiveConfig
+
+RUNS = Path("runs/benchmarks/raw_outcomes")
+TASKS = ("via_point", "grasp:box_medium")
+ITERATIONS = {"via_point": 150, "grasp:box_medium": 25}
+SEEDS = (10, 11, 12, 13, 14)
+OFFLINE_SEEDS = (100, 101, 102)
+TARGET_OBJECTS = ("box_small", "box_large", "cylinder_medium", "sphere_medium")
+TRANSFER_ITERATIONS = 20
+
+#: The loop's rows: (label, outcomes, model, model options).
+MODELS = {
+    "gp_features": ("GP on hand features (default)", "features", "gp", {}),
+    "gp_raw": ("GP on raw outcomes", "raw", "gp", {}),
+    "deep_raw": ("deep kernel on raw, ratings only", "raw", "deep_sequence", {}),
+    "deep_pretrained": ("deep kernel on raw + unrated library", "raw", "deep_sequence_pretrained", {}),
+}
+
+
+def noise_of(task: str) -> float | None:
+    """The programmed expert's noise as the other benchmarks use it (the grasp's cached level)."""
+    if task.startswith("grasp"):
+        return json.loads((RESULTS / "robot_tasks_noise.json").read_text())[task]
+    return None
+
+
+def build_task(task: str, outcomes: str) -> Any:
+    from rewardgp.experiments.registry import make_task
+    from rewardgp.tasks.raw import RawOutcomes
+
+    built = make_task(experiment(task, ActiveConfig(mode="oracle")))
+    return RawOutcomes(built) if outcomes == "raw" else built
+
+
+# --------------------------------------------------------------------------- one run
+
+
+def one_run(
+    *,
+    task: str,
+    key: str,
+    seed: int,
+    iterations: int,
+    config: ActiveConfig,
+    reward_model: str | None = None,
+    outcomes: str | None = None,
+) -> dict[str, Any]:
+    """One learner run with a model of :data:`MODELS` (``key``; ``oracle``: the true reward), cached.
+
+    Returns the row: ``task``, ``key``, ``seed``, ``initial``, ``final``, ``queries``,
+    ``history``, ``refit_wall``/``refit_cpu`` (seconds of each refit of this session),
+    ``model_path``, ``seconds``.
+    """
+    from rewardgp.active import ActiveRewardLearner
+    from rewardgp.experiments.active import run_learner
+    from rewardgp.experiments.registry import make_rater
+    from rewardgp.models import build_model
+    from rewardgp.models.io import load_reward_model, save_reward_model
+
+    set_threads(1)
+    if key == "oracle":
+        config = replace(config, mode="oracle")
+        outcomes = outcomes or "features"
+        model, options = "gp", {}
+    else:
+        _, own_outcomes, model, options = MODELS[key]
+        outcomes = outcomes or own_outcomes
+    noise = noise_of(task)
+    tag = run_tag(f"{key}_{outcomes}", config, noise=noise, reward_model=reward_model)
+    run_dir = RUNS / task.replace(":", "_") / tag / f"seed{seed}"
+    built = build_task(task, outcomes)
+    spec = experiment(task, config, seed=seed, iterations=iterations, noise=noise, run_dir=run_dir)
+    rater = None if config.mode == "oracle" else make_rater(spec, built)
+    source = None if reward_model is None else load_reward_model(reward_model)
+    factory = None if model == "gp" else (lambda o, r: build_model(model, o, r, **options))
+    learner = ActiveRewardLearner(built, rater, config, seed=seed, reward_model=source, model_factory=factory)
+    walls, cpus = [], []
+    refit = learner._refit
+
+    def timed_refit() -> None:
+        wall, cpu = time.perf_counter(), time.process_time()
+        refit()
+        walls.append(time.perf_counter() - wall)
+        cpus.append(time.process_time() - cpu)
+
+    learner._refit = timed_refit
+    start = time.perf_counter()
+    history, initial = run_learner(
+        learner, iterations=iterations, run_dir=run_dir, resume=True, tag=key, progress=False
+    )
+    model_path = None
+    if learner.model is not None and getattr(learner.model, "spec", None) is not None:
+        model_path = str(save_reward_model(learner.model, run_dir / "reward_model.pt"))
+    timing = run_dir / "refit_times.json"
+    if walls:  # this session refitted: keep its times (a cached run only reads them back)
+        timing.write_text(json.dumps({"wall": walls, "cpu": cpus}))
+    times = json.loads(timing.read_text()) if timing.exists() else {"wall": [], "cpu": []}
+    return {
+        "task": task,
+        "key": key,
+        "outcomes": outcomes,
+        "seed": seed,
+        "reward_model": reward_model,
+        "initial": initial,
+        "final": history[-1]["true_return"],
+        "queries": learner.num_queries,
+        "history": [{k: h[k] for k in ("iteration", "queries", "true_return")} for h in history],
+        "refit_wall": times["wall"],
+        "refit_cpu": times["cpu"],
+        "model_path": model_path,
+        "seconds": time.perf_counter() - start,
+    }
+
+
+def _run_all(jobs: list[dict[str, Any]], workers: int) -> list[dict[str, Any]]:
+    """:func:`one_run` of each job, in ``workers`` processes (joblib); runs resume from their checkpoints."""
+    if workers <= 1:
+        return [one_run(**job) for job in jobs]
+    from joblib import Parallel, delayed
+
+    return Parallel(n_jobs=workers, verbose=5)(delayed(one_run)(**job) for job in jobs)
+
+
+# --------------------------------------------------------------------------- loop
+
+
+def loop_rows(args) -> list[dict[str, Any]]:
+    base = ActiveConfig()
+    jobs = []
+    for seed in args.seeds:  # interleaved: every model of a seed side by side
+        for task in TASKS:
+            for key in ("oracle", *MODELS):
+                jobs.append({"task": task, "key": key, "seed": seed, "iterations": ITERATIONS[task], "config": base})
+    return _run_all(jobs, args.workers)
+
+
+def gaps(rows: list[dict], oracle: dict[int, dict]) -> list[float]:
+    return [(r["final"] - r["initial"]) / (oracle[r["seed"]]["final"] - r["initial"]) for r in rows]
+
+
+def loop_table(rows: list[dict[str, Any]]) -> tuple[str, dict[str, Any]]:
+    lines, payload = [], {}
+    for task in TASKS:
+        mine = [r for r in rows if r["task"] == task]
+        oracle = {r["seed"]: r for r in mine if r["key"] == "oracle"}
+        o_mean, o_se = mean_se([r["final"] for r in oracle.values()])
+        init = statistics.fmean(r["initial"] for r in mine)
+        lines.append(
+            f"{task}: {ITERATIONS[task]} iterations x {ActiveConfig().rollouts_per_iteration} rollouts, UCB, lambda "
+            f"{ActiveConfig().threshold}, seeds {', '.join(str(s) for s in sorted(oracle))}; initial true return "
+            f"{init:.3f}, oracle {o_mean:.3f} ± {o_se:.3f}"
+        )
+        head = (
+            f"{'model':38} {'final true return':>19} {'gap closed':>10} {'worst':>7} {'ratings':>8} "
+            f"{'fit s/refit wall':>16} {'cpu':>6} {'vs hand GP: gap':>16} {'ratings':>8}"
+        )
+        lines += [head, "-" * len(head)]
+        payload[task] = {"oracle": list(oracle.values()), "rows": {}}
+        reference = None
+        for key, (label, *_rest) in MODELS.items():
+            runs = [r for r in mine if r["key"] == key]
+            if not runs:
+                continue
+            g = gaps(runs, oracle)
+            m, se = mean_se([r["final"] for r in runs])
+            q = statistics.fmean(r["queries"] for r in runs)
+            walls = [t for r in runs for t in r["refit_wall"]]
+            cpus = [t for r in runs for t in r["refit_cpu"]]
+            wall = statistics.median(walls) if walls else math.nan
+            cpu = statistics.median(cpus) if cpus else math.nan
+            entry = {
+                "gap_closed_mean": statistics.fmean(g),
+                "gap_closed_min": min(g),
+                "queries_mean": q,
+                "final_mean": m,
+                "final_se": se,
+                "refit_wall_median": wall,
+                "refit_cpu_median": cpu,
+                "gaps": g,
+                "runs": runs,
+            }
+            if reference is None:
+                reference = entry
+            ratio_gap = entry["gap_closed_mean"] / reference["gap_closed_mean"]
+            ratio_q = q / reference["queries_mean"]
+            entry.update(gap_vs_hand=ratio_gap, ratings_vs_hand=ratio_q)
+            payload[task]["rows"][key] = entry
+            lines.append(
+                f"{label:38} {m:>10.3f} ± {se:<6.3f} {entry['gap_closed_mean']:>10.3f} {min(g):>7.3f} {q:>8.1f} "
+                f"{wall:>16.3f} {cpu:>6.3f} {ratio_gap:>16.2f} {ratio_q:>7.2f}x"
+            )
+        lines.append("")
+    lines.append(
+        "gap closed: (final - initial) / (oracle final - initial) per seed; worst: the lowest seed's; fit s/refit: "
+        "median seconds of one reward update's refit (wall, process CPU); vs hand GP: the row's mean gap and mean "
+        "ratings over the hand-feature GP's. Target: a deep kernel on raw outcomes >= 0.90 of the gap with <= 1.5x "
+        "the ratings on both tasks."
+    )
+    return "\n".join(lines), payload
+
+
+# --------------------------------------------------------------------------- transfer
+
+
+def transfer_rows(args, loop: list[dict[str, Any]], source_key: str) -> list[dict[str, Any]]:
+    base = ActiveConfig()
+    zero = replace(base, max_queries_per_iteration=0)
+    sources = {
+        (r["key"], r["seed"]): r["model_path"] for r in loop if r["task"] == "grasp:box_medium" and r["model_path"]
+    }
+    jobs = []
+    for seed in args.seeds:
+        for obj in TARGET_OBJECTS:
+            t = f"grasp:{obj}"
+            jobs.append({"task": t, "key": "oracle", "seed": seed, "iterations": TRANSFER_ITERATIONS, "config": base})
+            for key in ("gp_features", source_key):
+                if (key, seed) in sources:
+                    jobs.append(
+                        {
+                            "task": t,
+                            "key": key,
+                            "seed": seed,
+                            "iterations": TRANSFER_ITERATIONS,
+                            "config": zero,
+                            "reward_model": sources[(key, seed)],
+                        }
+                    )
+    return _run_all(jobs, args.workers)
+
+
+def transfer_table(rows: list[dict[str, Any]], source_key: str, loop_payload: dict) -> tuple[str, dict]:
+    src = loop_payload["grasp:box_medium"]["rows"]
+    lines = [
+        f"Reward transfer from grasp:box_medium ({ITERATIONS['grasp:box_medium']} iterations of UCB), 0 new ratings, "
+        f"{TRANSFER_ITERATIONS} iterations on each target, seeds {', '.join(str(s) for s in SEEDS)}; source gap closed: "
+        + ", ".join(f"{MODELS[k][0]} {src[k]['gap_closed_mean']:.3f}" for k in ("gp_features", source_key) if k in src),
+        f"{'target':16} {'learner':38} {'final quality':>16} {'gap closed':>11} {'worst':>7}",
+    ]
+    payload: dict[str, Any] = {}
+    for obj in TARGET_OBJECTS:
+        mine = [r for r in rows if r["task"] == f"grasp:{obj}"]
+        oracle = {r["seed"]: r for r in mine if r["key"] == "oracle"}
+        initial = statistics.fmean(r["initial"] for r in mine)
+        lines.append(f"{obj:16} {'initial policy':38} {initial:>9.2f}")
+        payload[obj] = {"initial": initial}
+        for key in ("gp_features", source_key, "oracle"):
+            runs = [r for r in mine if r["key"] == key]
+            if not runs:
+                continue
+            m, se = mean_se([r["final"] for r in runs])
+            g = gaps(runs, oracle)
+            label = "oracle (true reward)" if key == "oracle" else f"{MODELS[key][0]}, transferred"
+            lines.append(f"{'':16} {label:38} {m:>9.2f} ± {se:<4.2f} {statistics.fmean(g):>11.3f} {min(g):>7.3f}")
+            payload[obj][key] = {"final_mean": m, "final_se": se, "gaps": g}
+    return "\n".join(lines), payload
+
+
+# --------------------------------------------------------------------------- offline
+
+
+def offline_library(task: str, seed: int, iterations: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(raw outcomes N x d, hand features N x d', true rewards N)`` of an oracle run's library."""
+    from rewardgp.active import ActiveRewardLearner
+
+    built = build_task(task, "raw")
+    learner = ActiveRewardLearner(built, None, ActiveConfig(mode="oracle"), seed=seed)
+    for _ in range(iterations):
+        learner.step()
+    rollouts = learner.rollouts
+    return rollouts.outcomes, built.inner(rollouts).outcomes, built.true_reward(rollouts)
+
+
+OFFLINE_VARIANTS = {
+    "GP, hand features": ("gp", {}),
+    "GP, raw": ("gp", {}),
+    "conv, no guard": ("deep_sequence", {"weight_decay": 0.0, "check_every": 0}),
+    "conv, decay": ("deep_sequence", {"check_every": 0}),
+    "conv, decay + LOO choice": ("deep_sequence", {}),
+    "mlp, no guard": ("deep_sequence", {"architecture": "mlp", "weight_decay": 0.0, "check_every": 0}),
+    "mlp, decay": ("deep_sequence", {"architecture": "mlp", "check_every": 0}),
+    "mlp, decay + LOO choice": ("deep_sequence", {"architecture": "mlp"}),
+    "conv pretrained, decay + LOO": ("deep_sequence_pretrained", {}),
+    "mlp pretrained, decay + LOO": ("deep_sequence_pretrained", {"architecture": "mlp"}),
+}
+
+
+def section_offline(args) -> tuple[str, dict]:
+    from rewardgp.models import build_model
+
+    sizes = (10, 20, 40)
+    results: dict[str, dict[str, dict[int, list]]] = {}
+    for task in TASKS:
+        noise = noise_of(task)
+        results[task] = {v: {m: [] for m in sizes} for v in OFFLINE_VARIANTS}
+        for seed in OFFLINE_SEEDS:
+            raw, hand, reward = offline_library(task, seed, 25 if task.startswith("grasp") else 40)
+            sigma = float(noise) if noise is not None else 0.05 * float(reward.std())
+            g = torch.Generator().manual_seed(seed)
+            order = torch.randperm(raw.shape[0], generator=g)
+            test = order[:400]
+            rest = order[400:]
+            y_noise = sigma * torch.randn(reward.shape, generator=g, dtype=reward.dtype)
+            for m in sizes:
+                train = rest[:m]
+                for variant, (name, options) in OFFLINE_VARIANTS.items():
+                    x = hand if variant == "GP, hand features" else raw
+                    wall, cpu = time.perf_counter(), time.process_time()
+                    model = build_model(name, x[train], reward[train] + y_noise[train], **options)
+                    if hasattr(model, "observe_unrated"):
+                        model.observe_unrated(x)
+                    model.fit()
+                    fit_cpu = time.process_time() - cpu
+                    mean, std = model.predict(x[test])
+                    var = std**2 + model.noise_std**2
+                    target = reward[test]
+                    rmse = float(((mean - target) ** 2).mean().sqrt() / reward.std())
+                    nll = float((0.5 * torch.log(2 * math.pi * var) + 0.5 * (mean - target) ** 2 / var).mean())
+                    results[task][variant][m].append(
+                        {"rmse": rmse, "nll": nll, "cpu": fit_cpu, "wall": time.perf_counter() - wall}
+                    )
+                    print(task, seed, m, variant, f"rmse {rmse:.3f} nll {nll:.3f} cpu {fit_cpu:.2f}", flush=True)
+    lines = [
+        f"offline: m rated rollouts (true reward + the expert's noise) of an oracle run's library (grasp 25, via point "
+        f"40 iterations x 30), seeds {', '.join(str(s) for s in OFFLINE_SEEDS)}; RMSE / reward std and mean negative "
+        "log predictive density on 400 held-out rollouts of the same library (median over seeds); fit CPU s"
+    ]
+    for task in TASKS:
+        head = f"{task:30}" + "".join(f"{f'm={m} rmse':>11} {'nlpd':>8}" for m in sizes) + f" {'fit cpu s (m=40)':>17}"
+        lines += ["", head, "-" * len(head)]
+        for variant in OFFLINE_VARIANTS:
+            cells = ""
+            for m in sizes:
+                r = results[task][variant][m]
+                cells += (
+                    f"{statistics.median(x['rmse'] for x in r):>11.3f} {statistics.median(x['nll'] for x in r):>8.2f}"
+                )
+            cpu = statistics.median(x["cpu"] for x in results[task][variant][sizes[-1]])
+            lines.append(f"{variant:30}{cells} {cpu:>17.2f}")
+    return "\n".join(lines), results
+
+
+# --------------------------------------------------------------------------- main
+
+
+def write(sections: dict[str, tuple[str, Any]]) -> None:
+    """Merge ``sections`` into ``results/raw_outcomes.txt`` and ``.json`` (other sections kept)."""
+    path = RESULTS / "raw_outcomes.json"
+    saved = json.loads(path.read_text()) if path.exists() else {}
+    for name, (text, payload) in sections.items():
+        saved[name] = {"text": text, "payload": payload, "machine": machine_text()}
+    path.write_text(json.dumps(saved, indent=1, default=str))
+    order = [s for s in ("offline", "loop", "transfer") if s in saved]
+    text = "\n\n".join(f"[{s}] {saved[s]['machine']}\n{saved[s]['text']}" for s in order)
+    (RESULTS / "raw_outcomes.txt").write_text(text + "\n")
+    print(text)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--section", default="all", choices=["all", "offline", "loop", "transfer", "time"])
+    parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS))
+    args = parser.parse_args()
+    set_threads(1)
+    if args.section == "time":  # one run of each model, to size the rest
+        for task in TASKS:
+            for key in ("oracle", *MODELS):
+                start, cpu = time.perf_counter(), time.process_time()
+                row = one_run(
+                    task=task, key=key, seed=args.seeds[0], iterations=ITERATIONS[task], config=ActiveConfig()
+                )
+                print(
+                    task,
+                    key,
+                    f"wall {time.perf_counter() - start:.1f} s, cpu {time.process_time() - cpu:.1f} s,",
+                    f"final {row['final']:.3f}, queries {row['queries']}",
+                    flush=True,
+                )
+        return
+    sections = ["offline", "loop", "transfer"] if args.section == "all" else [args.section]
+    done: dict[str, tuple[str, Any]] = {}
+    if "offline" in sections:
+        done["offline"] = section_offline(args)
+        write({"offline": done["offline"]})
+    if "loop" in sections or "transfer" in sections:
+        rows = loop_rows(args)
+        text, payload = loop_table(rows)
+        write({"loop": (text, {t: {k: {**v, "runs": None} for k, v in p["rows"].items()} for t, p in payload.items()})})
+        if "transfer" in sections:
+            grasp = payload["grasp:box_medium"]["rows"]
+            deep = [k for k in ("deep_raw", "deep_pretrained") if k in grasp]
+            source = max(deep, key=lambda k: grasp[k]["gap_closed_mean"])  # the better deep kernel on the box
+            write({"transfer": transfer_table(transfer_rows(args, rows, source), source, payload)})
+
+
+if __name__ == "__main__":
+    main()
+
+
+__all__ = ["MODELS", "loop_table", "one_run", "section_offline"]
