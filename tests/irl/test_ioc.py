@@ -347,3 +347,70 @@ def test_fit_shows_progress_and_passes_each_objective_value(generator, capsys):
     with torch.no_grad():
         expected = likelihood.profile(result.params).objective + model.log_prior(result.params)
     assert result.objective == pytest.approx(float(expected), rel=1e-12)
+
+
+@pytest.mark.parametrize("horizon", [1, 2])
+def test_noisy_laplace_likelihood_is_the_noise_integral_of_the_maxent_density(horizon):
+    # An exactly quadratic reward in the controls (linear dynamics x_t = a x_{t-1} + b u_t, one
+    # state and one control, quadratic stage reward): the MaxEnt density exp(s r(u*)) / Z is
+    # Gaussian and the Laplace expansion exact, so the closed form must equal the density of
+    # u = u* + eps, eps ~ N(0, sigma^2 I), integrated over u* on a grid.
+    from rewardgp.irl.ioc import Linearization, StageDerivatives, noisy_laplace_log_likelihood
+
+    g_ = torch.Generator().manual_seed(horizon)
+    shape = (1, horizon, 1)
+    stage = StageDerivatives(
+        gx=torch.randn(shape, generator=g_, dtype=torch.float64),
+        gu=torch.randn(shape, generator=g_, dtype=torch.float64),
+        hxx=-(0.5 + torch.rand(1, horizon, 1, 1, generator=g_, dtype=torch.float64)),
+        huu=-(1.0 + torch.rand(1, horizon, 1, 1, generator=g_, dtype=torch.float64)),
+    )
+    lin = Linearization(
+        A=torch.full((1, horizon, 1, 1), 0.9, dtype=torch.float64),
+        B=torch.full((1, horizon, 1, 1), 0.7, dtype=torch.float64),
+    )
+    g, H = dense_action_hessian(stage, lin)
+    g, H = g[0], H[0]
+    for scale, sigma in ((3.0, 0.4), (0.7, 1.3), (20.0, 0.05)):
+        closed, feasible = noisy_laplace_log_likelihood(stage, lin, noise=sigma, scale=scale)
+        assert bool(feasible.all())
+        # u* - u on a grid around the MaxEnt mean -H^-1 g, +-9 of the wider standard deviation.
+        mean = -torch.linalg.solve(H, g)
+        spread = 9.0 * max(sigma, float(torch.linalg.eigvalsh(-scale * H).min()) ** -0.5)
+        ticks = [torch.linspace(float(m) - spread, float(m) + spread, 801 if horizon == 1 else 301) for m in mean]
+        grid = torch.stack(torch.meshgrid(*ticks, indexing="ij"), -1).reshape(-1, horizon).to(torch.float64)
+        cell = math.prod(float(t[1] - t[0]) for t in ticks)
+        log_maxent = scale * (grid @ g + 0.5 * ((grid @ H) * grid).sum(-1))
+        log_maxent = log_maxent - torch.logsumexp(log_maxent, 0) - math.log(cell)
+        log_noise = -0.5 * (grid * grid).sum(-1) / sigma**2 - horizon * math.log(sigma * math.sqrt(2 * math.pi))
+        numeric = torch.logsumexp(log_maxent + log_noise, 0) + math.log(cell)
+        assert float(closed[0]) == pytest.approx(float(numeric), abs=1e-6)
+    # As sigma -> 0 it is eq. 4 for the reward s r; it never exceeds the noise's own density.
+    exact = laplace_terms(StageDerivatives(*(2.0 * t for t in (stage.gx, stage.gu, stage.hxx, stage.huu))), lin)
+    tiny, _ = noisy_laplace_log_likelihood(stage, lin, noise=1e-7, scale=2.0)
+    assert float(tiny[0]) == pytest.approx(float(exact.log_likelihood[0]), abs=1e-5)
+    for scale in (1.0, 1e3, 1e9):
+        value, _ = noisy_laplace_log_likelihood(stage, lin, noise=0.5, scale=scale)
+        assert float(value[0]) <= -horizon * math.log(0.5 * math.sqrt(2 * math.pi)) + 1e-9
+
+
+def test_noisy_likelihood_gradients_and_fit_with_noise(generator):
+    from rewardgp.irl.ioc import noisy_laplace_log_likelihood
+    from rewardgp.irl.trajopt import demonstrations
+
+    task = Plane(horizon=5)
+    demos = demonstrations(task, 3, optimal="local", generator=generator)
+    demos = Trajectories(demos.starts, demos.controls + 0.02 * torch.randn(demos.controls.shape, generator=generator))
+    model = LinearReward.for_task(task)
+    likelihood = Likelihood(task, model, demos, noise=0.05)
+    w = (0.01 * torch.randn(25, generator=generator, dtype=torch.float64)).requires_grad_(True)
+    log_s = torch.tensor(2.0, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda w, s: likelihood.noisy({"state_weights": w}, s, 0.1).objective, (w, log_s))
+    stage = likelihood.stage({"state_weights": w.detach()})
+    with pytest.raises(ValueError, match="noise"):
+        noisy_laplace_log_likelihood(stage, likelihood.lin, noise=0.0, scale=1.0)
+    with pytest.raises(ValueError, match="noise"):
+        Likelihood(task, model, demos, noise=-1.0)
+    result = fit(task, model, demos, noise=0.05, max_iter=30)
+    assert math.isfinite(result.log_likelihood) and result.scale > 0
+    assert "log_scale" not in result.params

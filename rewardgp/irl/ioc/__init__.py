@@ -36,7 +36,7 @@ from rewardgp.irl.ioc.derivatives import (
     stage_derivatives,
 )
 from rewardgp.irl.ioc.fit import AugLagRound, IOCResult, Likelihood, Profile, find_feasible_dummy, fit
-from rewardgp.irl.ioc.laplace import LaplaceTerms, dense_action_hessian, laplace_terms
+from rewardgp.irl.ioc.laplace import LaplaceTerms, dense_action_hessian, laplace_terms, noisy_laplace_log_likelihood
 from rewardgp.irl.ioc.rewards import GPReward, IOCReward, LinearReward, farthest_points
 
 __all__ = [
@@ -67,5 +67,6 @@ __all__ = [
     "input_derivatives",
     "laplace_terms",
     "linearize",
+    "noisy_laplace_log_likelihood",
     "stage_derivatives",
 ]

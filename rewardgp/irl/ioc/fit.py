@@ -28,7 +28,7 @@ from rewardgp.irl.ioc.derivatives import (
     input_derivatives,
     linearize,
 )
-from rewardgp.irl.ioc.laplace import LaplaceTerms, laplace_terms
+from rewardgp.irl.ioc.laplace import LaplaceTerms, laplace_terms, noisy_laplace_log_likelihood
 from rewardgp.irl.ioc.rewards import IOCReward
 from rewardgp.optim import Constraint, Positive, minimize
 
@@ -49,14 +49,14 @@ class Profile:
     Attributes:
         objective: ``log L(s*) + log p(s*)`` (a scalar tensor, differentiable).
         log_likelihood: ``log L(s*)``, the summed Laplace log-likelihood at the fitted scale.
-        scale: ``s*``.
-        terms: The per-demonstration terms at ``s = 1``.
+        scale: ``s*`` (with control noise: the scale it was evaluated at, :meth:`Likelihood.noisy`).
+        terms: The per-demonstration terms at ``s = 1`` (``None`` with control noise).
     """
 
     objective: Tensor
     log_likelihood: Tensor
     scale: Tensor
-    terms: LaplaceTerms
+    terms: LaplaceTerms | None
 
 
 class Likelihood:
@@ -69,10 +69,20 @@ class Likelihood:
         reward: The parametric reward.
         demos: The demonstrations.
         scale_prior_mean: ``s_0``, the prior mean of the reward's scale (:class:`Profile`).
+        noise: ``sigma``, the standard deviation of a Gaussian perturbation of each control of
+            the examples (:func:`rewardgp.irl.ioc.noisy_laplace_log_likelihood`); 0: the examples
+            are exact MaxEnt samples (eq. 4) and the scale is profiled out (:meth:`profile`);
+            positive: the scale is a parameter (:meth:`noisy`).
     """
 
     def __init__(
-        self, task: ControlTask, reward: IOCReward, demos: Trajectories, *, scale_prior_mean: float = 10.0
+        self,
+        task: ControlTask,
+        reward: IOCReward,
+        demos: Trajectories,
+        *,
+        scale_prior_mean: float = 10.0,
+        noise: float = 0.0,
     ) -> None:
         if demos.controls.shape[-1] != task.control_dim or demos.starts.shape[-1] != task.state_dim:
             raise ValueError(
@@ -81,6 +91,9 @@ class Likelihood:
             )
         if not scale_prior_mean > 0:
             raise ValueError(f"scale_prior_mean must be positive; got {scale_prior_mean}")
+        if not (math.isfinite(noise) and noise >= 0):
+            raise ValueError(f"noise must be finite and >= 0; got {noise}")
+        self.noise = float(noise)
         self.task = task
         self.reward = reward
         self.demos = demos
@@ -126,6 +139,44 @@ class Likelihood:
             ll = ll * 0.0 - math.inf
         objective = ll - scale / s0 - math.log(s0)
         return Profile(objective=objective, log_likelihood=ll, scale=scale, terms=terms)
+
+    def noisy(
+        self,
+        params: dict[str, Tensor],
+        log_scale: Tensor,
+        theta_r: Tensor | float = 0.0,
+        *,
+        factor: object | None = None,
+    ) -> Profile:
+        """The likelihood of examples perturbed by control noise ``self.noise`` at the scale
+        ``exp(log_scale)``, with the same weak prior on the scale as :meth:`profile`.
+
+        The scale cannot be profiled in closed form here: the noise sets a unit of the controls
+        that the reward's scale is measured against, so ``fit`` learns ``log_scale``.
+        """
+        scale = torch.exp(log_scale)
+        ll, ok = noisy_laplace_log_likelihood(
+            self.stage(params, factor), self.lin, noise=self.noise, scale=scale, dummy=theta_r
+        )
+        ll = ll.sum() if bool(ok.all()) else ll.sum() * 0.0 - math.inf
+        s0 = self.scale_prior_mean
+        objective = ll - scale / s0 - math.log(s0)
+        return Profile(objective=objective, log_likelihood=ll, scale=scale, terms=None)
+
+    def objective(
+        self,
+        params: dict[str, Tensor],
+        theta_r: Tensor | float = 0.0,
+        *,
+        log_scale: Tensor | None = None,
+        factor: object | None = None,
+    ) -> Profile:
+        """:meth:`profile` without noise, :meth:`noisy` (which needs ``log_scale``) with it."""
+        if self.noise > 0:
+            if log_scale is None:
+                raise ValueError("with noise > 0 the likelihood needs log_scale")
+            return self.noisy(params, log_scale, theta_r, factor=factor)
+        return self.profile(params, theta_r, factor=factor)
 
     def log_likelihood(self, params: dict[str, Tensor], scale: Tensor | float) -> Tensor:
         """The summed Laplace log-likelihood of the reward ``scale * r`` at ``params`` (no dummy)."""
@@ -238,6 +289,7 @@ def fit(
     *,
     init: dict[str, Tensor] | None = None,
     scale_prior_mean: float = 10.0,
+    noise: float = 0.0,
     max_iter: int = 500,
     max_rounds: int = 20,
     tolerance: float = 1e-5,
@@ -270,6 +322,9 @@ def fit(
         demos: The demonstrations.
         init: Initial parameters (default: ``reward.initial_params``).
         scale_prior_mean: ``s_0`` of the scale's prior (:class:`Profile`): larger is weaker.
+        noise: The examples' control noise ``sigma`` (:class:`Likelihood`): with ``sigma > 0``
+            the likelihood is :func:`~rewardgp.irl.ioc.noisy_laplace_log_likelihood` and the
+            log-scale is learned with the reward (from the noiseless profile's ``s*``).
         max_iter: L-BFGS iterations per round (the reference uses 200 per round; one round from
             a feasible start gets the default 500).
         max_rounds: Augmented Lagrangian rounds at most (the reference uses 20).
@@ -290,21 +345,25 @@ def fit(
         An :class:`IOCResult`.
     """
     started = time.perf_counter()
-    likelihood = Likelihood(task, reward, demos, scale_prior_mean=scale_prior_mean)
+    likelihood = Likelihood(task, reward, demos, scale_prior_mean=scale_prior_mean, noise=noise)
     params = {k: v.detach().clone() for k, v in (init or reward.initial_params(generator=generator)).items()}
     with torch.no_grad():
         feasible_start = bool(likelihood.terms(params).feasible.all())
     use_dummy = always_dummy or not feasible_start
     theta_r = find_feasible_dummy(likelihood, params) if use_dummy else 0.0
+    if noise > 0:
+        with torch.no_grad():
+            params["log_scale"] = torch.log(likelihood.profile(params, theta_r).scale).to(reward.dtype)
     constraints: dict[str, Constraint] = dict(reward.constraints())
     if use_dummy:
         constraints["theta_r"] = Positive()
 
     def base(p: dict[str, Tensor]) -> Tensor:
-        rest = {k: v for k, v in p.items() if k != "theta_r"}
+        rest = {k: v for k, v in p.items() if k not in ("theta_r", "log_scale")}
         factor = reward.factor(rest)
         dummy = p.get("theta_r", 0.0)
-        return -(likelihood.profile(rest, dummy, factor=factor).objective + reward.log_prior(rest, factor))
+        profile = likelihood.objective(rest, dummy, log_scale=p.get("log_scale"), factor=factor)
+        return -(profile.objective + reward.log_prior(rest, factor))
 
     mu = lam = 0.0
     if use_dummy:
@@ -354,7 +413,7 @@ def fit(
         iterations += result.iterations
         evaluations += result.evaluations
         with torch.no_grad():
-            ll = float(likelihood.profile(params, theta_r).log_likelihood)
+            ll = float(_final(likelihood, params, theta_r).log_likelihood)
         rounds.append(AugLagRound(ll, theta_r, mu, lam, result.iterations, result.converged))
         bar.set_postfix(round=len(rounds), log_likelihood=f"{ll:.4g}", theta_r=f"{theta_r:.2e}")
         if not use_dummy:
@@ -366,7 +425,9 @@ def fit(
             break
     bar.close()
     with torch.no_grad():
-        final = likelihood.profile(params, 0.0)
+        final = _final(likelihood, params, 0.0)
+    params = {k: v for k, v in params.items() if k != "log_scale"}
+    with torch.no_grad():
         final_prior = float(reward.log_prior(params))
     return IOCResult(
         params=params,
@@ -382,3 +443,9 @@ def fit(
         seconds=time.perf_counter() - started,
         converged=theta_r <= tolerance and rounds[-1].converged,
     )
+
+
+def _final(likelihood: Likelihood, params: dict[str, Tensor], theta_r: float) -> Profile:
+    """The likelihood at ``params`` (which hold ``log_scale`` when the examples are noisy)."""
+    rest = {k: v for k, v in params.items() if k != "log_scale"}
+    return likelihood.objective(rest, theta_r, log_scale=params.get("log_scale"))

@@ -136,6 +136,61 @@ def laplace_terms(
     return LaplaceTerms(log_likelihood=ll, quadratic=quadratic, log_det=log_det, feasible=ok, h=h)
 
 
+def noisy_laplace_log_likelihood(
+    stage: StageDerivatives,
+    lin: Linearization,
+    *,
+    noise: float,
+    scale: Tensor | float,
+    dummy: Tensor | float = 0.0,
+) -> tuple[Tensor, Tensor]:
+    """The Laplace likelihood of examples that are Gaussian perturbations of MaxEnt samples.
+
+    The demonstrator draws ``u*`` from the MaxEnt distribution ``P(u*) ~ exp(s r(u*))`` and the
+    learner sees ``u = u* + eps``, ``eps ~ N(0, sigma^2 I)`` (a human's tremor, a sensor). The
+    Laplace expansion of Levine and Koltun 2012 (eq. 4) around the seen ``u`` makes ``P(u*)`` the
+    Gaussian ``N(u - H^-1 g, (-s H)^-1)`` (``g``, ``H`` of the normalised reward ``r`` at ``u``; the
+    mean is the Newton step's end, its density at ``u`` is eq. 4), and the noise integrates in
+    closed form: ``P(u) = N(u; u - H^-1 g, (-s H)^-1 + sigma^2 I)``. With ``P = -H`` and
+    ``d = 1 / (s sigma^2)``, by Woodbury's identity and ``|(s P)^-1 + sigma^2 I| = sigma^(2n) |P + d I| / |P|``::
+
+        log P(u) = s/2 (q(0) - q(d)) + 1/2 (l(0) - l(d)) - n log sigma - (n / 2) log 2 pi,
+        q(d) = -g^T (P + d I)^-1 g,   l(d) = log|P + d I|,   n = T d_u,
+
+    that is eq. 4 at ``H`` less eq. 4 at ``H - d I`` (the Riccati solve twice, the second with
+    ``-d I`` where the dummy feature goes). As ``sigma -> 0`` it is eq. 4 for the reward ``s r``.
+    Unlike eq. 4 it is bounded above by the noise's own density ``-n log sigma - (n/2) log 2 pi``:
+    curvature of the reward beyond ``s P >> sigma^-2`` no longer raises it (eq. 4's ``1/2 log|-H|``
+    grows without end as the reward bends more where an example rests), and the gradient term
+    becomes ``-||H^-1 g||^2 / (2 sigma^2)``: an example may sit a Newton step of about ``sigma``
+    from the reward's local optimum.
+
+    Args:
+        stage: The per-step derivatives of the normalised reward ``r`` at the examples.
+        lin: The dynamics Jacobians there.
+        noise: ``sigma > 0``, the standard deviation of the perturbation of each control.
+        scale: ``s > 0``, the reward's scale (the demonstrator's inverse temperature; a scalar,
+            may require grad).
+        dummy: A dummy weight added to ``-H`` in both solves (:func:`laplace_terms`).
+
+    Returns:
+        ``(log_likelihood, feasible)``, ``N`` each; ``-inf`` where ``-H + dummy I`` is not positive definite.
+    """
+    if not noise > 0:
+        raise ValueError(f"noise must be positive; got {noise}")
+    dtype = stage.gx.dtype
+    scale = torch.as_tensor(scale, dtype=dtype, device=stage.gx.device)
+    dummy = torch.as_tensor(dummy, dtype=dtype, device=stage.gx.device)
+    T, d_u = stage.gu.shape[1], stage.gu.shape[2]
+    n = T * d_u
+    exact = laplace_terms(stage, lin, dummy=dummy)
+    spread = laplace_terms(stage, lin, dummy=dummy + 1.0 / (scale * noise**2))
+    ll = 0.5 * scale * (exact.quadratic - spread.quadratic) + 0.5 * (exact.log_det - spread.log_det)
+    ll = ll - n * math.log(noise) - 0.5 * n * math.log(2.0 * math.pi)
+    ok = exact.feasible & spread.feasible
+    return torch.where(ok, ll, torch.full_like(ll, -math.inf)), ok
+
+
 def dense_action_hessian(stage: StageDerivatives, lin: Linearization) -> tuple[Tensor, Tensor]:
     """The dense ``g`` (``N x T d_u``) and ``H = J^T H_x J + H_u`` (``N x T d_u x T d_u``), actions
     ordered time-major. For checks and for the cubic-time baseline; the fit never forms them."""
