@@ -39,6 +39,46 @@ def exact_solves() -> gpytorch.settings.max_cholesky_size:
 
 
 @dataclass(frozen=True)
+class RefitRule:
+    """When :meth:`RewardGP.refit` fits the hyperparameters again, and from which starts.
+
+    A refit starts warm (the previous hyperparameters). It also starts fresh (the factory's
+    initial values) while there are few ratings, where poor optima live, and then each time
+    the number of ratings reaches the next power of two (so O(log n) fresh fits in a run).
+    Between those, the warm fit is skipped, and the model only conditioned on the new
+    ratings with the previous hyperparameters, when the start is already nearly stationary:
+    ``n * max|g|^2 < skip_below``, with ``g`` the gradient of the per-rating log marginal
+    likelihood (with priors) in the optimiser's raw hyperparameters. A fit from there gains
+    about ``n |g|^2 / (2 h)`` nats for a curvature ``h`` per rating; the threshold, with the
+    gains measured in the demo's runs, is in ``benchmarks/results/demo_speed.txt``. The
+    decision reads only the ratings and the previous model, so a resumed run makes it again.
+
+    Attributes:
+        fresh_up_to: Up to this many ratings every refit also starts fresh.
+        fresh_at_powers_of_two: Past ``fresh_up_to``, start fresh too when the number of
+            ratings reaches a power of two.
+        skip_below: The skip threshold on ``n * max|g|^2`` (``0``: always fit).
+    """
+
+    fresh_up_to: int = 8
+    fresh_at_powers_of_two: bool = True
+    skip_below: float = 0.0
+
+    def fresh_start_due(self, before: int, after: int) -> bool:
+        """Whether a refit from ``before`` to ``after`` ratings also starts fresh."""
+        if after <= self.fresh_up_to:
+            return True
+        return self.fresh_at_powers_of_two and after.bit_length() > max(before, 1).bit_length()
+
+
+#: Every refit fits from both starts: the rule before issue 16, kept for comparisons.
+EXHAUSTIVE_REFITS = RefitRule(fresh_up_to=2**62, skip_below=0.0)
+
+#: The rule :meth:`RewardGP.refit` follows unless given another one.
+REFIT_RULE = RefitRule()
+
+
+@dataclass(frozen=True)
 class Hyperparameters:
     """A reward GP's hyperparameters in the units of the raw outcomes and ratings.
 
@@ -215,18 +255,53 @@ class RewardGP(SingleTaskGP):
         self.eval()
         return float(value)
 
-    def refit(self, outcomes: Tensor, ratings: Tensor) -> RewardGP:
-        """A model of this configuration fitted to ``(outcomes, ratings)``, from two starts.
+    def fit_gradient(self) -> float:
+        """The largest gradient of the fit's objective at the current hyperparameters.
 
-        One start is warm (these hyperparameters), one fresh (a model built by name starts
-        from its factory's initial values; a model given its own kernel, and a deep kernel,
-        start warm only); the fit with the higher marginal likelihood wins. Warm starts alone
-        can stay for good in a poor optimum found on the first few ratings (an interpolating,
-        noise-free fit, say).
+        The objective is :func:`~botorch.fit.fit_gpytorch_mll`'s: the per-rating exact log
+        marginal likelihood plus log priors, in the raw (unconstrained) parameters the
+        optimiser moves; the fit stops when this is below its tolerance (1e-5).
         """
+        mll = ExactMarginalLogLikelihood(self.likelihood, self)
+        mll.train()
+        parameters = [p for p in mll.parameters() if p.requires_grad]
+        with exact_solves():
+            value = mll(self(*self.train_inputs), self.train_targets)
+            grads = torch.autograd.grad(value, parameters, allow_unused=True)
+        self.eval()
+        return max((float(g.abs().max()) for g in grads if g is not None), default=0.0)
+
+    def refit(self, outcomes: Tensor, ratings: Tensor, *, rule: RefitRule | None = None) -> RewardGP:
+        """A model of this configuration fitted to ``(outcomes, ratings)``.
+
+        The warm start is these hyperparameters; a fresh one (a model built by name starts
+        from its factory's initial values) is added where ``rule`` says; the fit with the
+        higher marginal likelihood wins. Warm starts alone can stay for good in a poor
+        optimum found on the first few ratings (an interpolating, noise-free fit, say). A
+        model given its own kernel, and a deep kernel, start warm only; a deep kernel always
+        fits. Where ``rule`` says the warm start is already good enough, no fit is run: the
+        model is these hyperparameters on the new data (the scaling follows the data).
+
+        Args:
+            outcomes: ``n x d`` all outcomes to fit to.
+            ratings: ``n`` their ratings.
+            rule: When to fit and from which starts; ``None``: :data:`REFIT_RULE`.
+        """
+        rule = REFIT_RULE if rule is None else rule
         warm = self.with_data(outcomes, ratings)
+        deep = hasattr(self, "feature_extractor")
+        n = warm.ratings.numel()
+        fresh = self._factory is not None and not deep and rule.fresh_start_due(self._ratings.numel(), n)
+        if not fresh and not deep and rule.skip_below > 0:
+            try:
+                stationary = n * warm.fit_gradient() ** 2 < rule.skip_below
+            except Exception:  # a start that cannot be evaluated is fitted (and there handled)
+                stationary = False
+            if stationary:
+                warm.eval()
+                return warm
         starts = [warm]
-        if self._factory is not None and not hasattr(self, "feature_extractor"):
+        if fresh:
             starts.append(self.new_like(outcomes, ratings))  # the factory's kernel, fresh
         candidates = []
         for model in starts:
