@@ -31,6 +31,7 @@ from rewardgp.active import MODES, ActiveConfig, ActiveRewardLearner, IterationS
 from rewardgp.experiments.registry import RATERS, TASKS, make_rater, make_task
 from rewardgp.experiments.rundir import RunDirectory, RunDirectoryError, RunStopped, check_binding
 from rewardgp.logging import RunLogger, atomic_save, load_checkpoint, write_json
+from rewardgp.logging.embedding import log_reward_model
 from rewardgp.models import RewardGP
 from rewardgp.raters.store import RatingStore
 from rewardgp.tasks.raw import RawOutcomes
@@ -372,6 +373,13 @@ def run_learner(
                 scalars["gp/log_marginal_likelihood"] = _log_marginal_likelihood(learner.model)
             logger.scalars(scalars, step)
             _log_questions(logger, learner, asked_before, stats.true_return)
+            # a deep kernel's training curve, and its embedding of the library in the projector
+            log_reward_model(
+                logger,
+                learner,
+                step,
+                embedding=bool(plot_every) and (step % plot_every == 0 or learner.iteration == iterations),
+            )
             if plot_every and (step % plot_every == 0 or learner.iteration == iterations):
                 batch = learner.rollouts[learner.library.rollout_ids[learner.batches[-1][1]]]
                 logger.figure("rollouts", learner.task.plot(batch), step)
