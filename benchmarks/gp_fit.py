@@ -5,7 +5,9 @@ Two peers, both fitted with ``fit_gpytorch_mll`` on the same d = 4 data:
 - ``SingleTaskGP`` given RewardGP's kernel, likelihood, priors and transforms, which isolates
   what the RewardGP class itself adds (its fixed-seed fit and exact Cholesky solves).
 
-The table is printed and written to ``benchmarks/results/gp_fit.txt``.
+The peers run interleaved (one of each in turn, after a warm-up round); the table gives the
+median wall time of each and, for RewardGP, its median process CPU time (the machine is shared).
+It is printed and written to ``benchmarks/results/gp_fit.txt``.
 
 Usage: ``python -m benchmarks.gp_fit [--repeats 5] [--threads 1]``
 """
@@ -13,6 +15,9 @@ Usage: ``python -m benchmarks.gp_fit [--repeats 5] [--threads 1]``
 from __future__ import annotations
 
 import argparse
+import statistics
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -25,7 +30,7 @@ from gpytorch.likelihoods import GaussianLikelihood
 from gpytorch.mlls import ExactMarginalLogLikelihood
 from gpytorch.priors import LogNormalPrior
 
-from benchmarks._common import machine_text, median_time, set_threads
+from benchmarks._common import machine_text, set_threads
 from rewardgp.models import RewardGP, squared_exponential
 
 
@@ -63,6 +68,21 @@ def fit_botorch_same_kernel(x, y):
     return model
 
 
+def interleaved(fns: list[Callable[[], object]], *, repeats: int) -> list[tuple[float, float]]:
+    """``(median wall s, median process s)`` of each of ``fns``, run in turn ``repeats`` times after one warm-up round."""
+    for fn in fns:
+        fn()
+    wall: list[list[float]] = [[] for _ in fns]
+    cpu: list[list[float]] = [[] for _ in fns]
+    for _ in range(repeats):
+        for i, fn in enumerate(fns):
+            w, c = time.perf_counter(), time.process_time()
+            fn()
+            wall[i].append(time.perf_counter() - w)
+            cpu[i].append(time.process_time() - c)
+    return [(statistics.median(w), statistics.median(c)) for w, c in zip(wall, cpu, strict=True)]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5)
@@ -72,20 +92,29 @@ def main() -> None:
     set_threads(args.threads)
     lines = [
         machine_text(),
-        f"fit time, median of {args.repeats} (threads={args.threads}), d = 4, float64; ratio = RewardGP / peer",
+        f"fit time, median of {args.repeats} interleaved (threads={args.threads}), d = 4, float64; wall s; "
+        "ratio = RewardGP / peer",
     ]
     lines.append(
-        f"{'n':>6} {'RewardGP s':>11} {'STGP same-kernel s':>19} {'ratio':>6} {'STGP default s':>15} {'ratio':>6}"
+        f"{'n':>6} {'RewardGP s':>11} {'(cpu s)':>8} {'STGP same-kernel s':>19} {'ratio':>6} {'STGP default s':>15} "
+        f"{'ratio':>6}"
     )
     lines.append("-" * len(lines[-1]))
     print("\n".join(lines), flush=True)
     for n in args.sizes:
         x, y = data(n)
         repeats = args.repeats if n <= 100 else max(3, args.repeats // 2)
-        ours, _ = median_time(lambda x=x, y=y: fit_reward_gp(x, y), repeats=repeats)
-        same, _ = median_time(lambda x=x, y=y: fit_botorch_same_kernel(x, y), repeats=repeats)
-        default, _ = median_time(lambda x=x, y=y: fit_botorch_default(x, y), repeats=repeats)
-        lines.append(f"{n:>6} {ours:>11.4f} {same:>19.4f} {ours / same:>6.2f} {default:>15.4f} {ours / default:>6.2f}")
+        (ours, ours_cpu), (same, _), (default, _) = interleaved(
+            [
+                lambda x=x, y=y, fit=fit: fit(x, y)
+                for fit in (fit_reward_gp, fit_botorch_same_kernel, fit_botorch_default)
+            ],
+            repeats=repeats,
+        )
+        lines.append(
+            f"{n:>6} {ours:>11.4f} {ours_cpu:>8.4f} {same:>19.4f} {ours / same:>6.2f} {default:>15.4f} "
+            f"{ours / default:>6.2f}"
+        )
         print(lines[-1], flush=True)
     (Path(__file__).parent / "results" / "gp_fit.txt").write_text("\n".join(lines) + "\n")
 

@@ -6,6 +6,7 @@ from botorch.models.model import Model
 from gpytorch.kernels import MaternKernel, ScaleKernel
 
 from rewardgp.models import RewardGP
+from rewardgp.models.gp import EXHAUSTIVE_REFITS, RefitRule
 
 D64 = torch.float64
 
@@ -207,3 +208,120 @@ def test_chained_conditioning_holds_no_autograd_graph(data, generator):
         model.predict(new_x)
     cached = _cached_tensors(model)
     assert cached and not any(t.requires_grad for t in cached)
+
+
+# ------------------------------------------------------------------ refits (issue 16)
+
+
+def plain_log_marginal_likelihood(x, y, log_lengthscale, log_outputscale, log_noise, mean):
+    """The per-rating exact log marginal likelihood of the scaled SE on normalised inputs and
+    standardised ratings, written out: -(r^T K^-1 r + log|K| + n log 2 pi) / (2 n)."""
+    lo, hi = x.min(0).values, x.max(0).values
+    xn = (x - lo) / (hi - lo)
+    r = (y - y.mean()) / y.std() - mean
+    d2 = ((xn[:, None, :] - xn[None, :, :]) ** 2).sum(-1)
+    K = log_outputscale.exp() * torch.exp(-d2 / (2 * log_lengthscale.exp() ** 2))
+    K = K + log_noise.exp() * torch.eye(len(y), dtype=D64)
+    L = torch.linalg.cholesky(K)
+    alpha = torch.cholesky_solve(r.unsqueeze(-1), L).squeeze(-1)
+    n = len(y)
+    return -(r @ alpha + 2 * L.diagonal().log().sum() + n * math.log(2 * math.pi)) / (2 * n)
+
+
+def plain_value_and_gradient(model, x, y):
+    """The plain log marginal likelihood at ``model``'s hyperparameters and its gradient in
+    (log lengthscale, log outputscale, log noise, mean)."""
+    params = [
+        torch.tensor(math.log(model.covar_module.base_kernel.lengthscale.item()), dtype=D64, requires_grad=True),
+        torch.tensor(math.log(float(model.covar_module.outputscale)), dtype=D64, requires_grad=True),
+        torch.tensor(math.log(float(model.likelihood.noise)), dtype=D64, requires_grad=True),
+        torch.tensor(float(model.mean_module.constant), dtype=D64, requires_grad=True),
+    ]
+    value = plain_log_marginal_likelihood(x, y, *params)
+    return float(value), torch.stack(torch.autograd.grad(value, params))
+
+
+WARM_ONLY = RefitRule(fresh_up_to=0, fresh_at_powers_of_two=False)
+
+
+def test_a_warm_refit_reaches_the_cold_fits_optimum(data):
+    # ML-II without priors: the optimum is where the written-out likelihood's gradient vanishes.
+    x, y = data
+    cold = RewardGP(x, y, priors=False).fit()
+    warm = RewardGP(x[:12], y[:12], priors=False).fit().refit(x, y, rule=WARM_ONLY)
+    for model in (cold, warm):
+        value, grad = plain_value_and_gradient(model, x, y)
+        assert value == pytest.approx(model.log_marginal_likelihood(), abs=1e-8)
+        assert float(grad.abs().max()) < 1e-3
+    a, b = cold.hyperparameters(), warm.hyperparameters()
+    assert b.signal_std == pytest.approx(a.signal_std, rel=1e-3)
+    assert b.noise_std == pytest.approx(a.noise_std, rel=1e-3)
+    assert torch.allclose(b.lengthscale, a.lengthscale, rtol=1e-3)
+
+
+def test_fresh_starts_follow_the_schedule():
+    rule = RefitRule()  # up to 8 ratings, then where the count reaches a power of two
+    assert all(rule.fresh_start_due(n - 1, n) for n in range(2, 9))
+    assert rule.fresh_start_due(15, 16) and rule.fresh_start_due(30, 33) and rule.fresh_start_due(40, 200)
+    assert not any(rule.fresh_start_due(n - 1, n) for n in (9, 10, 15, 17, 31, 33, 63))
+    assert not rule.fresh_start_due(16, 16)  # the same data again
+    assert all(EXHAUSTIVE_REFITS.fresh_start_due(n - 1, n) for n in (9, 17, 100, 1000))
+
+
+def count_fits(monkeypatch):
+    calls = []
+    fit = RewardGP.fit
+
+    def counted(self, **kwargs):
+        calls.append(self.ratings.numel())
+        return fit(self, **kwargs)
+
+    monkeypatch.setattr(RewardGP, "fit", counted)
+    return calls
+
+
+def test_refit_starts_fresh_where_due_and_warm_otherwise(data, monkeypatch):
+    x, y = data
+    model = RewardGP(x[:15], y[:15]).fit()
+    calls = count_fits(monkeypatch)
+    at_16 = model.refit(x[:16], y[:16])  # 16 is a power of two: warm and fresh
+    assert calls == [16, 16]
+    at_16.refit(x[:17], y[:17])  # warm only
+    assert calls == [16, 16, 17]
+    model.refit(x[:16], y[:16], rule=EXHAUSTIVE_REFITS)
+    assert calls == [16, 16, 17, 16, 16]
+
+
+def test_the_skip_rule_skips_only_an_unchanged_optimum_and_refits_when_ratings_move_it(data, monkeypatch):
+    x, y = data
+    rule = RefitRule(fresh_up_to=0, fresh_at_powers_of_two=False, skip_below=1e-6)
+    fitted = RewardGP(x[:17], y[:17], priors=False).fit()
+    assert 17 * fitted.fit_gradient() ** 2 < 1e-6  # a fitted model is stationary
+    calls = count_fits(monkeypatch)
+    same = fitted.refit(x[:17], y[:17], rule=rule)  # nothing changed: no fit
+    assert calls == []
+    assert same is not fitted and same.predict(x[:3])[0].equal(fitted.predict(x[:3])[0])
+    # Eight more ratings, from the other half of the data: the optimum moves, so it is fitted.
+    moved = fitted.refit(x, y, rule=rule)
+    assert calls == [25]
+    _, grad = plain_value_and_gradient(moved, x, y)
+    assert float(grad.abs().max()) < 1e-3
+    assert not torch.allclose(moved.hyperparameters().lengthscale, fitted.hyperparameters().lengthscale, rtol=1e-3)
+    # Other ratings of the same outcomes: the optimum moves again, and it is fitted again.
+    scaled = fitted.refit(x[:17], 2 * y[:17] + torch.sin(3 * x[:17, 0]), rule=rule)
+    assert calls == [25, 17]
+    assert scaled.fit_gradient() < 1e-3
+
+
+def test_a_refit_model_is_rebuilt_exactly_from_its_state(data):
+    # What a resumed run does: the model is (ratings, hyperparameters), whichever way refit went.
+    x, y = data
+    model = RewardGP(x[:15], y[:15]).fit()
+    skip_all = RefitRule(fresh_up_to=0, fresh_at_powers_of_two=False, skip_below=math.inf)
+    test = x[:4] + 0.1
+    for refitted in (model.refit(x[:16], y[:16]), model.refit(x[:16], y[:16], rule=skip_all)):
+        rebuilt = refitted.new_like(x[:16], y[:16])
+        rebuilt.load_state_dict(refitted.state_dict())
+        rebuilt.eval()
+        for a, b in zip(refitted.predict(test), rebuilt.predict(test), strict=True):
+            assert torch.equal(a, b)
