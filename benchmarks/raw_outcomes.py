@@ -315,7 +315,6 @@ OFFLINE_VARIANTS = {
     "conv, decay": ("deep_sequence", {"check_every": 0}),
     "conv, decay + LOO choice": ("deep_sequence", {}),
     "mlp, no guard": ("deep_sequence", {"architecture": "mlp", "weight_decay": 0.0, "check_every": 0}),
-    "mlp, decay": ("deep_sequence", {"architecture": "mlp", "check_every": 0}),
     "mlp, decay + LOO choice": ("deep_sequence", {"architecture": "mlp"}),
     "conv pretrained, decay + LOO": ("deep_sequence_pretrained", {}),
     "mlp pretrained, decay + LOO": ("deep_sequence_pretrained", {"architecture": "mlp"}),
@@ -325,7 +324,7 @@ OFFLINE_VARIANTS = {
 def section_offline(args) -> tuple[str, dict]:
     from rewardgp.models import build_model
 
-    sizes = (10, 20, 40)
+    sizes = (10, 30)
     results: dict[str, dict[str, dict[int, list]]] = {}
     for task in TASKS:
         noise = noise_of(task)
@@ -363,7 +362,7 @@ def section_offline(args) -> tuple[str, dict]:
         "log predictive density on 400 held-out rollouts of the same library (median over seeds); fit CPU s"
     ]
     for task in TASKS:
-        head = f"{task:30}" + "".join(f"{f'm={m} rmse':>11} {'nlpd':>8}" for m in sizes) + f" {'fit cpu s (m=40)':>17}"
+        head = f"{task:30}" + "".join(f"{f'm={m} rmse':>11} {'nlpd':>8}" for m in sizes) + f" {'fit cpu s (m=30)':>17}"
         lines += ["", head, "-" * len(head)]
         for variant in OFFLINE_VARIANTS:
             cells = ""

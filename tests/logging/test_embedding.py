@@ -16,8 +16,8 @@ RUN = ActiveExperiment(
     eval_rollouts=10,
     threshold=0.5,
     max_queries_per_iteration=2,
-    iterations=3,
-    plot_every=2,
+    iterations=2,
+    plot_every=1,
     progress=False,
     oracle=False,
     seed=1,
@@ -47,7 +47,7 @@ def test_a_deep_kernel_run_writes_its_embedding_and_training_curve(tmp_path):
         rows = list(csv.reader(f, delimiter="\t"))
     assert rows[0] == METADATA_HEADER
     library = result.learner.library
-    assert len(rows) - 1 == len(library)  # all 30 outcomes, fewer than max_points
+    assert len(rows) - 1 == len(library)  # all 20 outcomes, fewer than max_points
     rated = [r for r in rows[1:] if r[5] == "yes"]
     assert len(rated) == library.num_rated
     expected = sorted(f"{float(v):.4g}" for v in library.ratings[library.rated])

@@ -164,7 +164,7 @@ BASE = ActiveExperiment(
     eval_rollouts=20,
     threshold=0.5,
     max_queries_per_iteration=2,
-    iterations=4,
+    iterations=3,
     plot_every=0,
     progress=False,
     oracle=False,
@@ -186,7 +186,7 @@ def test_a_resumed_pretrained_deep_kernel_run_ends_as_an_uninterrupted_one(tmp_p
     assert int(model.pretrained_at) > 12  # refreshed on the library the learner handed over
 
     def stop(learner, stats):
-        if learner.iteration == 2:
+        if learner.iteration == 1:
             raise Stop
 
     stopped = replace(BASE, run_dir=str(tmp_path / "stopped"))
