@@ -1,0 +1,140 @@
+"""Damped Newton for a batch of small, smooth, convex problems with exact derivatives.
+
+:func:`~rewardgp.optim.minimize` drives L-BFGS through autograd, which suits objectives
+with many parameters and no closed-form Hessian (GPIRL, IOC, the GP's evidence). A dual
+with a handful of variables and a closed-form Hessian, the REPS dual for one, is solved
+in a few Newton steps, where each L-BFGS iteration would cost several autograd passes for
+the same arithmetic (``benchmarks/reps_speed.py`` measures the difference). The problems
+of a batch are independent: each takes its own step and its own step length, and the
+batch stops when every problem has converged. A constraint is the caller's
+reparametrisation (REPS steps its temperature in its logarithm).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from torch import Tensor
+
+from rewardgp.optim.minimize import OptimizeResult
+
+#: ``x -> (value, gradient, Hessian)`` of ``b`` problems: ``b``, ``b x d``, ``b x d x d``.
+Derivatives = Callable[[Tensor], tuple[Tensor, Tensor, Tensor]]
+
+_ARMIJO = 1e-4  # sufficient decrease: f(x + t s) <= f(x) + c t g^T s
+_BACKTRACKS = 40  # halvings of the step before giving up on a descent direction
+_DAMPING = 1e-10  # Levenberg damping, relative to the largest curvature, of a singular Hessian
+
+
+def newton(
+    derivatives: Derivatives,
+    x0: Tensor,
+    *,
+    max_iter: int = 100,
+    tolerance_grad: float = 1e-9,
+    max_step: float | None = None,
+) -> OptimizeResult:
+    """Minimise ``b`` independent convex functions of ``d`` variables by damped Newton.
+
+    Each iteration solves ``H s = -g`` (a singular ``H``, as in a direction in which the
+    function is flat, is damped to ``H + mu I`` with ``mu`` a tiny multiple of its largest
+    diagonal entry), then halves the step of each problem until its Armijo condition
+    holds. A problem has converged when its largest gradient entry is below
+    ``tolerance_grad``, or when its Newton decrement ``-g^T s`` is at the rounding level
+    of its value (which is where float32 stops).
+
+    Args:
+        derivatives: The value (``b``), gradient (``b x d``) and a positive semi-definite
+            Hessian (``b x d x d``; a Gauss-Newton-like approximation that is exact at the
+            minimum keeps the convergence quadratic) at ``x`` (``b x d``).
+        x0: ``b x d`` starting points.
+        max_iter: Newton iterations.
+        tolerance_grad: Stop when the largest gradient entry is below this.
+        max_step: The largest change of any coordinate in one step (the step is scaled
+            down to it), for problems whose curvature can vanish (an infinite step); ``None``
+            for no limit.
+
+    Returns:
+        An :class:`OptimizeResult` whose ``params["x"]`` is the ``b x d`` solution and whose
+        ``value`` (and ``values``, one per evaluation) is the sum over the batch.
+    """
+    if x0.dim() != 2 or not x0.is_floating_point():
+        raise ValueError(f"x0 must be a floating-point b x d tensor; got {x0.dtype} of shape {tuple(x0.shape)}")
+    if max_iter < 0:
+        raise ValueError(f"max_iter must be >= 0; got {max_iter}")
+    if max_step is not None and not max_step > 0:
+        raise ValueError(f"max_step must be > 0 or None; got {max_step}")
+    rounding = 16 * torch.finfo(x0.dtype).eps
+    with torch.no_grad():
+        x = x0.detach()
+        f, g, h = derivatives(x)
+        values = [f]
+        iterations, reason, converged = 0, f"iteration budget reached ({max_iter})", False
+        if not bool((torch.isfinite(f) & torch.isfinite(g).all(-1)).all()):
+            return _result(x, f, values, 0, False, "non-finite objective at the start")
+        slack = rounding * f.abs().clamp_min(1.0)  # value changes below this are rounding
+        flat = -rounding * slack
+        while True:
+            step = _direction(h, g)
+            if max_step is not None:
+                longest = step.abs().amax(-1, keepdim=True)
+                step = step * (max_step / longest).clamp_max(1.0)
+            slope = (g * step).sum(-1)  # minus the Newton decrement
+            if not bool(((g.abs().amax(-1) > tolerance_grad) & (slope < flat)).any()):
+                gmax = float(g.abs().max())
+                reason, converged = f"converged (largest gradient {gmax:.2e}, tolerance {tolerance_grad:.0e})", True
+                break
+            if iterations >= max_iter:
+                break
+            iterations += 1
+            x_try = x + step
+            f_try, g_try, h_try = derivatives(x_try)
+            values.append(f_try)
+            accept = f_try <= torch.add(f + slack, slope, alpha=_ARMIJO)  # NaN is never accepted
+            if not bool(accept.all()):
+                t = torch.ones_like(f)
+                for _ in range(_BACKTRACKS):
+                    t = torch.where(accept, t, 0.5 * t)
+                    x_try = x + t.unsqueeze(-1) * step
+                    f_try, g_try, h_try = derivatives(x_try)
+                    values.append(f_try)
+                    accept = f_try <= f + slack + _ARMIJO * t * slope
+                    if bool(accept.all()):
+                        break
+                else:
+                    reason = "line search found no decrease"
+                    break
+            x, f, g, h = x_try, f_try, g_try, h_try
+    return _result(x, f, values, iterations, converged, reason)
+
+
+def _direction(h: Tensor, g: Tensor) -> Tensor:
+    """The Newton step ``-H^{-1} g``, damped where ``H`` is singular."""
+    if h.shape[-1] == 1:  # one variable: a division (zero curvature: a huge step, see max_step)
+        return -g / h[..., 0].clamp_min(torch.finfo(h.dtype).tiny ** 0.5)
+    step, info = torch.linalg.solve_ex(h, g)
+    if bool(info.any()):
+        eye = torch.eye(h.shape[-1], dtype=h.dtype, device=h.device)
+        mu = _DAMPING * torch.diagonal(h, dim1=-2, dim2=-1).amax(-1).clamp_min(torch.finfo(h.dtype).tiny)
+        for _ in range(12):
+            chol, info = torch.linalg.cholesky_ex(h + mu[..., None, None] * eye)
+            if not bool(info.any()):
+                break
+            mu = torch.where(info > 0, 100 * mu, mu)
+        step = torch.cholesky_solve(g.unsqueeze(-1), chol).squeeze(-1)
+    return -step
+
+
+def _result(
+    x: Tensor, f: Tensor, values: list[Tensor], iterations: int, converged: bool, reason: str
+) -> OptimizeResult:
+    return OptimizeResult(
+        value=float(f.sum()),
+        params={"x": x},
+        iterations=iterations,
+        evaluations=len(values),
+        converged=converged,
+        reason=reason,
+        values=tuple(torch.stack(values).sum(-1).tolist()),
+    )
