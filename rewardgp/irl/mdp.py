@@ -233,13 +233,22 @@ class TabularMDP:
         """
         return self.expected_by_action(values).transpose(-1, -2)
 
-    def expected_by_action(self, values: Tensor) -> Tensor:
+    def expected_by_action(self, values: Tensor, *, out: Tensor | None = None) -> Tensor:
         """``E[values(s') | s, a]`` in action-major layout: ``... x S`` in, ``... x A x S`` out.
 
         Reductions over actions (logsumexp, max, a policy's mean) are 2-3x faster over the
         contiguous rows of this layout than over the last dimension of ``S x A``.
+
+        Args:
+            values: ``... x S``.
+            out: A contiguous ``A x S`` tensor to write into, for one ``S`` vector that needs no
+                gradient (the solvers' sweeps: one product, no allocation, no copy).
         """
         num_states, num_actions = self.num_states, self.num_actions
+        if out is not None:
+            _check_out(out, values, (num_actions, num_states), num_states)
+            torch.mv(self._forward, values, out=out.view(-1))
+            return out
         if values.dim() == 1:
             if values.requires_grad:
                 out = _SparseProduct.apply(self._forward, self._backward, values[:, None]).squeeze(-1)
@@ -258,9 +267,19 @@ class TabularMDP:
         """
         return self.pushforward_by_action(weights.transpose(-1, -2))
 
-    def pushforward_by_action(self, weights: Tensor) -> Tensor:
-        """:meth:`pushforward` for action-major weights ``... x A x S``."""
+    def pushforward_by_action(self, weights: Tensor, *, out: Tensor | None = None) -> Tensor:
+        """:meth:`pushforward` for action-major weights ``... x A x S``.
+
+        Args:
+            weights: ``... x A x S``.
+            out: A contiguous ``S`` tensor to write into, for one ``A x S`` array of weights (contiguous)
+                that needs no gradient (as in :meth:`expected_by_action`).
+        """
         num_states, num_actions = self.num_states, self.num_actions
+        if out is not None:
+            _check_out(out, weights, (num_states,), (num_actions, num_states))
+            torch.mv(self._backward, weights.view(-1), out=out)
+            return out
         if weights.dim() == 2:
             if weights.requires_grad:
                 flat = weights.reshape(num_actions * num_states, 1).contiguous()
@@ -415,6 +434,22 @@ def _in_dtype(name: str, value: Tensor, *, dtype: torch.dtype, device: torch.dev
         except ValueError as err:
             raise ValueError(f"{name}: {err}") from None
     return value
+
+
+def _check_out(out: Tensor, x: Tensor, shape: tuple[int, ...], x_shape: int | tuple[int, int]) -> None:
+    """An ``out=`` product is for the solvers' no-grad sweeps: one contiguous input, one contiguous output."""
+    x_shape = (x_shape,) if isinstance(x_shape, int) else x_shape
+    if (
+        tuple(out.shape) != shape
+        or tuple(x.shape) != x_shape
+        or not out.is_contiguous()
+        or not x.is_contiguous()
+        or (torch.is_grad_enabled() and (x.requires_grad or out.requires_grad))
+    ):
+        raise ValueError(
+            f"out= takes one contiguous input of shape {x_shape} and a contiguous output of shape {shape}, "
+            f"without gradients; got {tuple(x.shape)} and {tuple(out.shape)}"
+        )
 
 
 def _check_indices(name: str, value: object, size: int) -> Tensor:

@@ -42,6 +42,9 @@ from rewardgp.irl.mdp import TabularMDP
 
 DEFAULT_TOLERANCE = 1e-8
 DEFAULT_MAX_ITERATIONS = 100_000
+#: How far apart (as a share of ``-log tiny``: 354 in float64, 44 in float32) the discounted next
+#: values may lie for one shift to serve every state of a soft backup (see :class:`_SoftBackup`).
+_SHIFT_RANGE = 0.5
 
 
 @dataclass(frozen=True)
@@ -477,9 +480,109 @@ def _log_normalize(q_by_action: Tensor) -> Tensor:
     return shifted - shifted.exp().sum(-2, keepdim=True).log()
 
 
-def _policy_expected(mdp: TabularMDP, policy_by_action: Tensor, x: Tensor) -> Tensor:
-    """``P_pi x``: ``sum_a pi(a | s) E[x(s') | s, a]``, the policy given as ``... x A x S``."""
+class _SoftBackup:
+    """One soft Bellman backup into given memory, action-major, with its scratch allocated once.
+
+    ``Q = r + gamma E V'``, ``V = logsumexp_a Q``, and ``Q - V`` left where ``Q`` was (see
+    :func:`_log_normalize` for why the shift and the log-sum are taken off separately). For one
+    reward (no batch) the product writes straight into ``Q`` (:meth:`TabularMDP.expected_by_action`
+    with ``out``) and every later step works in place: a sweep allocates nothing.
+
+    A reward per state (``S``, repeated over actions) cancels from the policy,
+    ``log pi(a | s) = gamma E V'(s, a) - logsumexp_a gamma E V'(s, .)``, and the shift that keeps
+    ``exp`` in range need not be each state's maximum: any ``c >= max gamma V'`` with
+    ``gamma (max V' - min V') <= `` :data:`_SHIFT_RANGE` of the dtype keeps every state's sum of
+    ``exp(gamma E V' - c)`` between ``sqrt(tiny)`` and ``A``, so its logarithm loses nothing. The
+    shift then goes into the product (``E (gamma V' - c) = gamma E V' - c``, rows summing to 1),
+    which saves the reward's add and the maximum over actions: two of the sweep's passes over
+    ``A x S``. Otherwise (rewards per state-action, a batch, or values spread wider) each state
+    is shifted by its own maximum.
+
+    The range of ``V'`` is read off the values only when the bounds carried from the last backup
+    no longer certify it: ``V(s) = r(s) + gamma E V'`` plus a log-sum in ``[0, log A]``, so
+    ``min V >= min r + gamma min V'`` and ``max V <= max r + gamma max V' + log A``. A finite
+    recursion then reads its values once in dozens of steps (each read is a device sync).
+    """
+
+    def __init__(self, mdp: TabularMDP, r_by_action: Tensor) -> None:
+        self.mdp, self.r = mdp, r_by_action
+        self.single = r_by_action.dim() == 2
+        # A state reward arrives expanded over actions (stride 0, see state_action_reward).
+        self.state_reward = r_by_action[0] if self.single and r_by_action.stride(0) == 0 else None
+        self.limit = _SHIFT_RANGE * -math.log(torch.finfo(r_by_action.dtype).tiny)
+        stats = (*r_by_action.shape[:-2], 1, mdp.num_states)
+        self.exp_q = r_by_action.new_empty(r_by_action.shape)
+        self.shift, self.log_total = r_by_action.new_empty(stats), r_by_action.new_empty(stats)
+        self.scaled = r_by_action.new_empty(mdp.num_states) if self.single else None
+        if self.state_reward is not None:
+            self.reward_range = tuple(float(x) for x in torch.aminmax(self.state_reward))
+        self.last: Tensor | None = None  # the values the last backup wrote, and bounds on them
+        self.bounds = (0.0, 0.0)
+
+    def __call__(self, next_values: Tensor | None, q: Tensor, values: Tensor, *, normalize: bool = True) -> Tensor:
+        """Write ``Q - V`` (or ``Q`` less a shift, without ``normalize``) into ``q`` (``... x A x S``)
+        and ``V`` into ``values`` (``... x S``); ``next_values`` ``None`` means ``V' = 0``. Returns ``values``."""
+        mdp, gamma = self.mdp, self.mdp.discount
+        fits = self.single and q.is_contiguous() and (next_values is None or next_values.is_contiguous())
+        if fits and self.state_reward is not None:
+            if next_values is None:
+                low = high = 0.0
+            elif next_values is self.last and gamma * (self.bounds[1] - self.bounds[0]) <= self.limit:
+                low, high = self.bounds
+            else:
+                low, high = (float(x) for x in torch.aminmax(next_values))
+            if gamma * (high - low) <= self.limit:
+                self.last = values
+                self.bounds = (
+                    self.reward_range[0] + gamma * low,
+                    self.reward_range[1] + gamma * high + math.log(mdp.num_actions),
+                )
+                return self._state_reward_backup(next_values, gamma * high, q, values, normalize=normalize)
+        self.last = None
+        if next_values is None:
+            q.copy_(self.r)
+        elif fits:
+            scaled = next_values if gamma == 1.0 else torch.mul(next_values, gamma, out=self.scaled)
+            mdp.expected_by_action(scaled, out=q).add_(self.r)
+        else:
+            torch.add(self.r, mdp.expected_by_action(next_values), alpha=gamma, out=q)
+        torch.amax(q, -2, keepdim=True, out=self.shift)
+        q.sub_(self.shift)
+        torch.sum(torch.exp(q, out=self.exp_q), -2, keepdim=True, out=self.log_total).log_()
+        if normalize:
+            q.sub_(self.log_total)
+        return torch.add(self.shift.squeeze(-2), self.log_total.squeeze(-2), out=values)
+
+    def _state_reward_backup(
+        self, next_values: Tensor | None, shift: float, q: Tensor, values: Tensor, *, normalize: bool
+    ) -> Tensor:
+        """The backup for a reward per state with one shift ``c = max gamma V'`` for all states."""
+        if next_values is None:
+            q.zero_()
+        else:
+            scaled = torch.mul(next_values, self.mdp.discount, out=self.scaled).sub_(shift)
+            self.mdp.expected_by_action(scaled, out=q)
+        log_total = torch.sum(torch.exp(q, out=self.exp_q), -2, keepdim=True, out=self.log_total).log_()
+        if normalize:
+            q.sub_(log_total)
+        return torch.add(log_total.squeeze(-2), self.state_reward, out=values).add_(shift)
+
+
+def _policy_expected(mdp: TabularMDP, policy_by_action: Tensor, x: Tensor, *, scratch: Tensor | None = None) -> Tensor:
+    """``P_pi x``: ``sum_a pi(a | s) E[x(s') | s, a]``, the policy given as ``... x A x S``; one
+    ``x`` (``S``) is multiplied in a contiguous ``A x S`` ``scratch`` when one is given."""
+    if scratch is not None and x.dim() == 1 and x.is_contiguous():
+        return mdp.expected_by_action(x, out=scratch).mul_(policy_by_action).sum(-2)
     return (policy_by_action * mdp.expected_by_action(x)).sum(-2)
+
+
+def _policy_pushforward(mdp: TabularMDP, policy_by_action: Tensor, x: Tensor, *, scratch: Tensor) -> Tensor:
+    """``P_pi^T x``: ``sum_{s,a} x(s) pi(a | s) P(s' | s, a)``, the weights formed in ``scratch``
+    (``... x A x S``, the policy's shape)."""
+    weights = torch.mul(policy_by_action, x.unsqueeze(-2), out=scratch)
+    if weights.dim() == 2:
+        return mdp.pushforward_by_action(weights, out=x.new_empty(mdp.num_states))
+    return mdp.pushforward_by_action(weights)
 
 
 def _solve_values(
@@ -489,8 +592,9 @@ def _solve_values(
     absolute, or relative to ``||b||_inf / (1 - gamma)`` (for adjoints, whose scale is arbitrary)."""
     scale = max(float(b.abs().max()) / (1.0 - mdp.discount), 1e-300) if relative else 1.0
     policy_by_action = policy.transpose(-1, -2).contiguous()
+    scratch = torch.empty_like(policy_by_action) if policy_by_action.dim() == 2 else None
     x, _, _ = _iterate_values(
-        lambda v: b + mdp.discount * _policy_expected(mdp, policy_by_action, v),
+        lambda v: torch.add(b, _policy_expected(mdp, policy_by_action, v, scratch=scratch), alpha=mdp.discount),
         torch.zeros_like(b),
         mdp.discount,
         tolerance * scale,
@@ -513,11 +617,12 @@ def _solve_flow(mdp: TabularMDP, policy: Tensor, b: Tensor, tolerance: float, ma
     iterations = 0
     previous: float | None = None
     gap = 1
+    scratch = torch.empty_like(policy_by_action)
     while iterations < max_iterations:
         for _ in range(min(gap, max_iterations - iterations) - 1):
-            x = b + gamma * mdp.pushforward_by_action(policy_by_action * x.unsqueeze(-2))
+            x = _policy_pushforward(mdp, policy_by_action, x, scratch=scratch).mul_(gamma).add_(b)
             iterations += 1
-        y = b + gamma * mdp.pushforward_by_action(policy_by_action * x.unsqueeze(-2))
+        y = _policy_pushforward(mdp, policy_by_action, x, scratch=scratch).mul_(gamma).add_(b)
         iterations += 1
         ratio = c * (y - x).abs().sum(-1) / (tolerance * scale)
         x = y
@@ -545,9 +650,10 @@ class _SoftFixedPoint(torch.autograd.Function):
     @staticmethod
     def forward(ctx, r, v0, mdp, tolerance, max_iterations, stats):  # type: ignore[override]
         with torch.no_grad():
-            r_by_action = r.transpose(-1, -2).contiguous()
+            r_by_action = r.transpose(-1, -2)  # a state reward stays stride 0 over actions (_SoftBackup)
+            backup, q = _SoftBackup(mdp, r_by_action), torch.empty_like(r_by_action)
             values, iterations, converged = _iterate_values(
-                lambda v: torch.logsumexp(torch.add(r_by_action, mdp.expected_by_action(v), alpha=mdp.discount), -2),
+                lambda v: backup(v, q, torch.empty_like(v), normalize=False),
                 v0,
                 mdp.discount,
                 tolerance,
@@ -628,20 +734,9 @@ class _FiniteSoftSweeps(torch.autograd.Function):
             log_policy = r.new_empty(*batch, horizon, num_actions, num_states)
             values = r.new_empty(*batch, horizon, num_states)
             steps, step_values = log_policy.unbind(-3), values.unbind(-2)
-            exp_q = r.new_empty(*batch, num_actions, num_states)
+            backup = _SoftBackup(mdp, r)
             for t in reversed(range(horizon)):
-                q = steps[t]
-                if t == horizon - 1:
-                    q.copy_(r)  # V_T = 0
-                else:
-                    torch.add(r, mdp.expected_by_action(step_values[t + 1]), alpha=mdp.discount, out=q)
-                # logsumexp's own steps, with the shift and the log-sum taken off Q separately
-                # (see _log_normalize): the same passes over memory, and pi_t's rows sum to 1.
-                shift = q.amax(-2, keepdim=True)
-                q.sub_(shift)
-                log_total = torch.sum(torch.exp(q, out=exp_q), -2, keepdim=True).log_()
-                q.sub_(log_total)
-                torch.add(shift.squeeze(-2), log_total.squeeze(-2), out=step_values[t])
+                backup(None if t == horizon - 1 else step_values[t + 1], steps[t], step_values[t])  # V_T = 0
         ctx.save_for_backward(log_policy)
         ctx.mdp = mdp
         return log_policy, values
@@ -652,17 +747,23 @@ class _FiniteSoftSweeps(torch.autograd.Function):
         (log_policy,) = ctx.saved_tensors
         mdp = ctx.mdp
         horizon = log_policy.shape[-3]
-        grad_r = log_policy.new_zeros(log_policy.shape[:-3] + log_policy.shape[-2:])
-        carry = None
+        step_shape = log_policy.shape[:-3] + log_policy.shape[-2:]
+        grad_r = log_policy.new_zeros(step_shape)
+        pi, g_q, g_value = log_policy.new_empty(step_shape), log_policy.new_empty(step_shape), None
+        single = log_policy.dim() == 3
+        carry = log_policy.new_empty(log_policy.shape[-1]) if single else None
         for t in range(horizon):
             g_log_policy = grad_log_policy[..., t, :, :]
-            g_value = grad_values[..., t, :] - g_log_policy.sum(-2)
-            if carry is not None:
-                g_value = g_value + carry
-            g_q = torch.addcmul(g_log_policy, log_policy[..., t, :, :].exp(), g_value.unsqueeze(-2))
+            g_value = torch.sub(grad_values[..., t, :], g_log_policy.sum(-2), out=g_value)
+            if t > 0:
+                g_value.add_(carry)
+            torch.addcmul(g_log_policy, torch.exp(log_policy[..., t, :, :], out=pi), g_value.unsqueeze(-2), out=g_q)
             grad_r += g_q
             if t + 1 < horizon:
-                carry = mdp.discount * mdp.pushforward_by_action(g_q)
+                if single:
+                    mdp.pushforward_by_action(g_q, out=carry).mul_(mdp.discount)
+                else:
+                    carry = mdp.discount * mdp.pushforward_by_action(g_q)
         return grad_r, None, None
 
 
@@ -680,12 +781,16 @@ class _FiniteFlow(torch.autograd.Function):
             steps, policies = out.unbind(-2), policy.unbind(-3)
             steps[0].copy_(initial)
             weights = policy.new_empty(policy.shape[:-3] + policy.shape[-2:])
+            single = weights.dim() == 2
             for t in range(horizon - 1):
                 if log_space:
                     torch.exp(policies[t], out=weights).mul_(steps[t].unsqueeze(-2))
                 else:
                     torch.mul(policies[t], steps[t].unsqueeze(-2), out=weights)
-                steps[t + 1].copy_(mdp.pushforward_by_action(weights))
+                if single:  # the product writes the next row itself
+                    mdp.pushforward_by_action(weights, out=steps[t + 1])
+                else:
+                    steps[t + 1].copy_(mdp.pushforward_by_action(weights))
         ctx.save_for_backward(policy, out)
         ctx.mdp, ctx.log_space = mdp, log_space
         return out
@@ -697,14 +802,21 @@ class _FiniteFlow(torch.autograd.Function):
         mdp = ctx.mdp
         horizon = policy.shape[-3]
         grad_policy = torch.zeros_like(policy, memory_format=torch.contiguous_format)
+        step_shape = policy.shape[:-3] + policy.shape[-2:]
+        single = len(step_shape) == 2
+        u, pi_u = policy.new_empty(step_shape), policy.new_empty(step_shape)
+        pi = policy.new_empty(step_shape) if ctx.log_space else None
         lam = grad[..., horizon - 1, :]
         for t in reversed(range(horizon - 1)):
-            u = mdp.expected_by_action(lam)
-            pi = policy[..., t, :, :].exp() if ctx.log_space else policy[..., t, :, :]
+            if single and lam.is_contiguous():
+                mdp.expected_by_action(lam, out=u)
+            else:
+                u = mdp.expected_by_action(lam)
+            step = torch.exp(policy[..., t, :, :], out=pi) if ctx.log_space else policy[..., t, :, :]
             g = torch.mul(visits[..., t, :].unsqueeze(-2), u, out=grad_policy[..., t, :, :])
             if ctx.log_space:
-                g.mul_(pi)
-            lam = grad[..., t, :] + (pi * u).sum(-2)
+                g.mul_(step)
+            lam = torch.sum(torch.mul(step, u, out=pi_u), -2).add_(grad[..., t, :])
         return grad_policy, lam, None, None
 
 

@@ -385,3 +385,66 @@ def test_huge_rewards_converge_to_what_rounding_allows(mdp, generator, recwarn):
     hard = value_iteration(mdp, reward, tolerance=1e-10)
     torch.testing.assert_close(solution.values, hard.values, rtol=1e-9, atol=0)
     assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]
+
+
+# --- the in-place sweeps against the straightforward formulas ---
+
+
+@pytest.mark.parametrize("scale", [1.0, 70.0])
+def test_one_reward_sweeps_match_dense_unrolled_recursions_values_and_gradients(generator, scale):
+    # One state reward takes the in-place path with one shift for all states (rewardgp.irl.soft_vi
+    # _SoftBackup); at scale 70 the values spread past what one shift may serve within the horizon,
+    # so the sweeps fall back to a shift per state part of the way. Both must be the plain recursion.
+    mdp = random_mdp(40, 4, branch_factor=5, discount=0.97, generator=generator)
+    p = mdp.dense()
+    reward = (scale * torch.randn(40, generator=generator, dtype=torch.float64)).requires_grad_()
+    w_v, w_l = (
+        torch.randn(20, 40, generator=generator, dtype=torch.float64),
+        torch.randn(20, 40, 4, generator=generator),
+    )
+    w_l, w_d = w_l.double(), torch.randn(20, 40, generator=generator, dtype=torch.float64)
+    solution = soft_value_iteration_finite(mdp, reward, horizon=20)
+    values, log_policy = _dense_finite(p, reward.unsqueeze(-1).expand(40, 4), 20, mdp.discount)
+    torch.testing.assert_close(solution.values, values, rtol=1e-12, atol=1e-12 * scale)
+    torch.testing.assert_close(solution.log_policy, log_policy, rtol=1e-10, atol=1e-10 * scale)
+    torch.testing.assert_close(solution.policy.sum(-1), torch.ones(20, 40, dtype=torch.float64), rtol=0, atol=1e-13)
+    visits = state_visitation_finite(mdp, solution, horizon=20)
+    rows, x = [mdp.initial], mdp.initial
+    for t in range(19):
+        x = torch.einsum("s,sa,sat->t", x, log_policy[t].exp(), p)
+        rows.append(x)
+    plain = torch.stack(rows)
+    torch.testing.assert_close(visits, plain)
+    ours = (solution.values * w_v).sum() + (solution.log_policy * w_l).sum() + (visits * w_d).sum()
+    dense = (values * w_v).sum() + (log_policy * w_l).sum() + (plain * w_d).sum()
+    torch.testing.assert_close(torch.autograd.grad(ours, reward)[0], torch.autograd.grad(dense, reward)[0])
+
+
+def test_one_shift_and_a_shift_per_state_give_the_same_solutions(generator, monkeypatch):
+    import rewardgp.irl.soft_vi as soft_vi
+
+    mdp = random_mdp(30, 3, branch_factor=4, discount=0.9, generator=generator)
+    finite = random_mdp(30, 3, branch_factor=4, discount=1.0, generator=generator)
+    reward = 5.0 * torch.randn(30, generator=generator, dtype=torch.float64)
+
+    def solve():
+        a = soft_value_iteration(mdp, reward, tolerance=1e-12)
+        b = soft_value_iteration_finite(finite, reward, horizon=15)
+        return a.values, a.log_policy, b.values, b.log_policy, state_visitation_finite(finite, b, horizon=15)
+
+    one_shift = solve()
+    monkeypatch.setattr(soft_vi, "_SHIFT_RANGE", 0.0)  # every state shifted by its own maximum
+    per_state = solve()
+    for a, b in zip(one_shift, per_state, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-11)
+    # float32: one shift serves values spread up to 44, the per-state shift the rest.
+    mdp32 = finite.to(dtype=torch.float32)
+    for factor in (1.0, 20.0):
+        r32 = factor * reward.float()
+        monkeypatch.setattr(soft_vi, "_SHIFT_RANGE", 0.5)
+        fast = soft_value_iteration_finite(mdp32, r32, horizon=15)
+        monkeypatch.setattr(soft_vi, "_SHIFT_RANGE", 0.0)
+        slow = soft_value_iteration_finite(mdp32, r32, horizon=15)
+        torch.testing.assert_close(fast.values, slow.values, rtol=1e-5, atol=1e-5 * factor)
+        torch.testing.assert_close(fast.policy, slow.policy, rtol=1e-4, atol=1e-5)
+        assert (fast.policy.sum(-1) - 1).abs().max() < 1e-5
