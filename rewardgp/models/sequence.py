@@ -235,23 +235,6 @@ class SequenceDeepKernelRewardGP(DeepKernelRewardGP):
     likelihood with the two guards of the module docstring; :meth:`refit` starts warm and runs
     ``refit_steps``. Its posterior, ``noise_std`` and everything BoTorch's acquisition functions
     use are :class:`~rewardgp.models.RewardGP`'s.
-
-    Args:
-        outcomes: ``n x (L * k)`` raw outcomes.
-        ratings: ``n`` ratings.
-        samples: ``L``.
-        architecture: ``conv`` or ``mlp`` (:class:`SequenceExtractor`).
-        feature_dim: ``p``.
-        hidden: The extractor's width.
-        seed: Seeds the initial weights (a private generator).
-        steps: Adam steps of a first fit.
-        refit_steps: Adam steps of a warm refit.
-        lr: The learning rate.
-        weight_decay: Decoupled decay of the network's weights towards its anchor, per unit of
-            the learning rate (AdamW's convention).
-        check_every: Steps between leave-one-out checkpoints; ``0`` keeps the last step.
-        noise_lower: Lower bound of the standardised noise variance.
-        priors: The log-normal prior on the noise (see :class:`~rewardgp.models.RewardGP`).
     """
 
     _name = "deep_sequence"
@@ -274,6 +257,25 @@ class SequenceDeepKernelRewardGP(DeepKernelRewardGP):
         noise_lower: float = 1e-4,
         priors: bool = True,
     ) -> None:
+        """A deep-kernel reward GP on raw ``(outcomes, ratings)``, unfitted (call :meth:`fit`).
+
+        Args:
+            outcomes: ``n x (L * k)`` raw outcomes.
+            ratings: ``n`` ratings.
+            samples: ``L``.
+            architecture: ``conv`` or ``mlp`` (:class:`SequenceExtractor`).
+            feature_dim: ``p``.
+            hidden: The extractor's width.
+            seed: Seeds the initial weights (a private generator).
+            steps: Adam steps of a first fit.
+            refit_steps: Adam steps of a warm refit.
+            lr: The learning rate.
+            weight_decay: Decoupled decay of the network's weights towards its anchor, per unit of
+                the learning rate (AdamW's convention).
+            check_every: Steps between leave-one-out checkpoints; ``0`` keeps the last step.
+            noise_lower: Lower bound of the standardised noise variance.
+            priors: The log-normal prior on the noise (see :class:`~rewardgp.models.RewardGP`).
+        """
         outcomes = torch.as_tensor(outcomes)
         if outcomes.dim() != 2:
             raise ValueError(f"outcomes must have 2 dimensions; got shape {tuple(outcomes.shape)}")
@@ -445,14 +447,6 @@ class PretrainedSequenceRewardGP(SequenceDeepKernelRewardGP):
     likelihood's weight decay pulls the extractor towards the encoder (L2-SP). The autoencoder
     and the library size it was trained at are in the state dict, so a resumed run continues
     as an uninterrupted one.
-
-    Args:
-        pretrain_steps: Adam steps of the first autoencoder training.
-        refresh_steps: Adam steps of a refresh (continuing from the last weights).
-        refresh_growth: Retrain when the outcomes handed over number this factor times those
-            of the last training.
-        pretrain_lr: The autoencoder's learning rate.
-        **kwargs: :class:`SequenceDeepKernelRewardGP`'s.
     """
 
     _name = "deep_sequence_pretrained"
@@ -468,6 +462,18 @@ class PretrainedSequenceRewardGP(SequenceDeepKernelRewardGP):
         pretrain_lr: float = 3e-3,
         **kwargs: Any,
     ) -> None:
+        """A deep-kernel reward GP whose extractor is pretrained on unrated outcomes, unfitted.
+
+        Args:
+            outcomes: ``n x (L * k)`` raw outcomes.
+            ratings: ``n`` ratings.
+            pretrain_steps: Adam steps of the first autoencoder training.
+            refresh_steps: Adam steps of a refresh (continuing from the last weights).
+            refresh_growth: Retrain when the outcomes handed over number this factor times those
+                of the last training.
+            pretrain_lr: The autoencoder's learning rate.
+            **kwargs: :class:`SequenceDeepKernelRewardGP`'s.
+        """
         for name, value in (("pretrain_steps", pretrain_steps), ("refresh_steps", refresh_steps)):
             if not isinstance(value, int) or value < 0:
                 raise ValueError(f"{name} must be an integer >= 0; got {value!r}")
@@ -558,7 +564,13 @@ def _check_options(name: str, kwargs: dict[str, Any], *classes: type) -> None:
     "(kwargs: samples, architecture, feature_dim, hidden, seed, steps, weight_decay, ...)",
 )
 def deep_sequence_reward_gp(outcomes: Tensor, ratings: Tensor, **kwargs: Any) -> SequenceDeepKernelRewardGP:
-    """The model ``"deep_sequence"``: :class:`SequenceDeepKernelRewardGP` (its keyword arguments)."""
+    """The model ``"deep_sequence"``: :class:`SequenceDeepKernelRewardGP` (its keyword arguments).
+
+    Args:
+        outcomes: ``n x (L * k)`` raw outcomes.
+        ratings: ``n`` ratings.
+        **kwargs: The class's keyword arguments (plain values).
+    """
     _check_options("deep_sequence", kwargs, SequenceDeepKernelRewardGP)
     return SequenceDeepKernelRewardGP(outcomes, ratings, **kwargs)
 
@@ -569,7 +581,13 @@ def deep_sequence_reward_gp(outcomes: Tensor, ratings: Tensor, **kwargs: Any) ->
     "outcomes (kwargs: deep_sequence's and pretrain_steps, refresh_steps, refresh_growth)",
 )
 def pretrained_sequence_reward_gp(outcomes: Tensor, ratings: Tensor, **kwargs: Any) -> PretrainedSequenceRewardGP:
-    """The model ``"deep_sequence_pretrained"``: :class:`PretrainedSequenceRewardGP` (its keyword arguments)."""
+    """The model ``"deep_sequence_pretrained"``: :class:`PretrainedSequenceRewardGP` (its keyword arguments).
+
+    Args:
+        outcomes: ``n x (L * k)`` raw outcomes.
+        ratings: ``n`` ratings.
+        **kwargs: The class's keyword arguments (plain values).
+    """
     _check_options("deep_sequence_pretrained", kwargs, SequenceDeepKernelRewardGP, PretrainedSequenceRewardGP)
     return PretrainedSequenceRewardGP(outcomes, ratings, **kwargs)
 
