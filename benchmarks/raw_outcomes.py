@@ -9,7 +9,8 @@ Sections (run one or all):
   rollouts of the same library. Plain GP on raw outcomes, a conv or an MLP extractor without a
   guard, with weight decay, with decay and the leave-one-out checkpoint choice, and pretrained
   on the library (an autoencoder) before the fit.
-- ``loop``: via-point and grasp (medium box), seeds 10-14, the default loop (UCB, lambda 1.5):
+- ``loop``: via-point (40 iterations; raw outcomes: the path and the via point, see
+  :func:`with_context`) and grasp (medium box), seeds 10-14, the default loop (UCB, lambda 1.5):
   the plain GP on hand features (today's default), the plain GP on raw outcomes, the deep
   kernel on raw outcomes trained on ratings only, and with representation learning on the
   unrated library. Gap to the oracle closed (mean and worst seed), ratings asked, fit time
@@ -63,11 +64,49 @@ def noise_of(task: str) -> float | None:
 
 
 def build_task(task: str, outcomes: str) -> Any:
+    """The task with ``features`` or ``raw`` outcomes; the via point's raw outcomes also carry
+    the via point (:func:`with_context`)."""
     from rewardgp.experiments.registry import make_task
     from rewardgp.tasks.raw import RawOutcomes
 
     built = make_task(experiment(task, ActiveConfig(mode="oracle")))
-    return RawOutcomes(built) if outcomes == "raw" else built
+    if outcomes != "raw":
+        return built
+    return with_context(built) if task == "via_point" else RawOutcomes(built)
+
+
+def with_context(task: Any) -> Any:
+    """``RawOutcomes(task)`` whose recording also holds the context as channels constant over time.
+
+    The via-point arm's raw recording is its end-effector path alone, but its reward is the
+    path's distance from the via point, which is the rollout's context, drawn anew for each
+    rollout: no model of the path alone can learn it (the deep kernel closed 0.29 of the gap on
+    seed 10 without it, the plain GP 0.57), and a person rating the movement sees the via point.
+    The grasp's recording is in the hand's frame already, where the object's start pose does
+    not matter.
+    """
+    from rewardgp.tasks.base import Rollouts
+    from rewardgp.tasks.raw import RawOutcomes
+
+    class RawWithContext(RawOutcomes):
+        def __init__(self, inner: Any) -> None:
+            super().__init__(inner)
+            self._path_channels = len(self.channel_names)
+            self.channel_names = (*self.channel_names, *(f"context_{i}" for i in range(inner.context_dim)))
+            self.outcome_dim = self.samples * len(self.channel_names)
+
+        def execute(self, contexts: torch.Tensor, parameters: torch.Tensor) -> Rollouts:
+            rollouts = super().execute(contexts, parameters)
+            path = rollouts.outcomes.reshape(len(contexts), self.samples, self._path_channels)
+            context = contexts.to(path)[:, None, :].expand(-1, self.samples, -1)
+            return Rollouts(
+                contexts=rollouts.contexts,
+                parameters=rollouts.parameters,
+                outcomes=torch.cat([path, context], dim=-1).flatten(1),
+                paths=rollouts.paths,
+            )
+
+    return RawWithContext(task)
 
 
 # --------------------------------------------------------------------------- one run
