@@ -1,6 +1,7 @@
 """The asker: puts the learner's questions to a rater through the rating store.
 
-The store records; the asker asks (Daniel et al. 2014, Table I, "query the expert"). Every
+The store records; the asker asks (Daniel et al. 2014, Table I, "query the expert"): ratings
+of single rollouts (:func:`ask_ratings`) or comparisons of two (:func:`ask_comparisons`). Every
 answer is committed to the :class:`~rewardgp.raters.store.RatingStore` before the learner
 sees it, and a question the store has answered before (a resumed run re-executing its
 interrupted iteration) is answered from the store instead of being asked again.
@@ -16,10 +17,26 @@ import torch
 from torch import Tensor
 
 from rewardgp.raters.base import Rater
-from rewardgp.raters.feedback import Query, Rating
+from rewardgp.raters.feedback import Comparison, Query, Rating
 from rewardgp.raters.human import HumanRater
 from rewardgp.raters.store import RatingStore, StoreMismatchError
 from rewardgp.tasks.base import Rollouts
+
+
+def can_compare(rater: object) -> bool:
+    """Whether ``rater`` answers comparisons as well as ratings.
+
+    A :class:`~rewardgp.raters.base.Rater` does when its class overrides
+    :meth:`~rewardgp.raters.base.Rater.compare` (a
+    :class:`~rewardgp.raters.human.HumanRater` when it overrides
+    :meth:`~rewardgp.raters.human.HumanRater.ask_comparison`); any other object when it has
+    a ``compare`` method (duck typing, as :func:`ask_ratings` takes any ``rate``).
+    """
+    if isinstance(rater, HumanRater):
+        return type(rater).ask_comparison is not HumanRater.ask_comparison
+    if isinstance(rater, Rater):
+        return type(rater).compare is not Rater.compare
+    return callable(getattr(rater, "compare", None))
 
 
 def rater_name(rater: object) -> str:
@@ -133,3 +150,102 @@ def ask_ratings(
             if state is not None and hasattr(rater, "load_state_dict"):
                 rater.load_state_dict(state)
     return [store.rating(q.query_id) for q in questions]
+
+
+def ask_comparisons(
+    store: RatingStore,
+    rater: Rater,
+    first: Rollouts,
+    second: Rollouts,
+    *,
+    first_ids: Tensor | Sequence[int],
+    second_ids: Tensor | Sequence[int],
+    iteration: int,
+    kind: str,
+    acquisition_value: float = math.nan,
+    ratio: float = math.nan,
+) -> list[Comparison]:
+    """Ask ``rater`` which of ``first[i]`` and ``second[i]`` is better, through the store; every answer committed first.
+
+    The comparisons' :func:`ask_ratings`: a pair asked before in this iteration (a resumed
+    run re-executing its interrupted iteration) is answered from the store and not asked
+    again, and a programmed rater's state is then set to what it was after that answer; an
+    open one is asked again. A :class:`~rewardgp.raters.human.HumanRater` is asked one pair
+    at a time (:meth:`~rewardgp.raters.human.HumanRater.ask_comparison`), each answer
+    committed before the next; any other rater answers the open pairs in one batch
+    (``rater.compare(first, second)``), committed in one transaction with its state.
+
+    Args:
+        store: The run's store.
+        rater: A rater that compares (:func:`can_compare`).
+        first: ``n`` rollouts, shown first (left); recorded in the store.
+        second: ``n`` rollouts, shown second (right); recorded in the store.
+        first_ids: Their ``n`` ids.
+        second_ids: Their ``n`` ids; ``second_ids[i] != first_ids[i]``, and no pair twice.
+        iteration: The learner's iteration.
+        kind: ``"initial"``, ``"query"`` or ``"all"``.
+        acquisition_value: The acquisition value of a nominated pair, else ``nan``.
+        ratio: The posterior standard deviation of ``f(first) - f(second)`` over the noise's, else ``nan``.
+
+    Returns:
+        The ``n`` answers as committed (``answer`` 1, -1, 0, or ``nan`` = skipped), read back from the store.
+
+    Raises:
+        ValueError: If the ids do not match the rollouts, a pair repeats a rollout or is given
+            twice, or the rater does not compare (before anything is asked).
+    """
+    a = [int(i) for i in torch.as_tensor(first_ids).reshape(-1).tolist()]
+    b = [int(i) for i in torch.as_tensor(second_ids).reshape(-1).tolist()]
+    for name, ids, batch in (("first_ids", a, first), ("second_ids", b, second)):
+        if len(ids) != len(batch):
+            raise ValueError(f"{name} must have length {len(batch)} like its rollouts; got {len(ids)}")
+    if len(a) != len(b):
+        raise ValueError(f"first and second must have the same length; got {len(a)} and {len(b)}")
+    pairs = list(zip(a, b, strict=True))
+    for j, (x, y) in enumerate(pairs):
+        if x == y:
+            raise ValueError(f"pair {j} compares rollout {x} with itself")
+    if len(set(pairs)) != len(pairs):
+        raise ValueError("a pair is given twice; each pair is asked once per iteration")
+    if not can_compare(rater):
+        raise ValueError(
+            f"{rater_name(rater)} does not compare rollouts (it has no compare method of its own): "
+            "ask it ratings instead"
+        )
+
+    def put(x: int, y: int) -> Query:
+        return store.open_comparison(
+            x, y, iteration=iteration, kind=kind, acquisition_value=acquisition_value, ratio=ratio
+        )
+
+    name = rater_name(rater)
+    if isinstance(rater, HumanRater):
+        questions = []
+        for j, (x, y) in enumerate(pairs):  # a question is put (opened) only when it is shown
+            q = put(x, y)
+            questions.append(q)
+            if q.status != "open":
+                continue
+            expected, at_most = store.expected_queries()
+            shown = dataclasses.replace(q, expected=expected, at_most=at_most)
+            answer = rater.ask_comparison(first[j], second[j], shown, store=store)
+            if store.query(q.query_id).status == "open":
+                store.answer_comparison(q.query_id, answer, rater=name)
+    else:
+        questions = [put(x, y) for x, y in pairs]
+        todo = [j for j, q in enumerate(questions) if q.status == "open"]
+        if todo:
+            answers = torch.as_tensor(rater.compare(first[todo], second[todo])).reshape(-1)
+            if answers.shape[0] != len(todo):
+                raise ValueError(f"the rater returned {answers.shape[0]} answers for {len(todo)} pairs")
+            state = rater.state_dict() if hasattr(rater, "state_dict") else None
+            store.answer_comparisons(
+                [(questions[j].query_id, float(answers[k])) for k, j in enumerate(todo)],
+                rater=name,
+                rater_state=state,
+            )
+        else:  # all answered before: the rater goes on from its state after them
+            state = store.rater_state(questions[-1].query_id)
+            if state is not None and hasattr(rater, "load_state_dict"):
+                rater.load_state_dict(state)
+    return [store.comparison(q.query_id) for q in questions]

@@ -148,6 +148,42 @@ class HumanRater(Rater):
                 (:meth:`~rewardgp.raters.store.RatingStore.answer`) before acknowledging it.
         """
 
+    def ask_comparison(
+        self, first: Rollouts, second: Rollouts, query: Query, *, store: RatingStore | None = None
+    ) -> float:
+        """Which of two rollouts is better: 1 (first, left), -1 (second, right), 0 (about equal), ``nan`` (skipped).
+
+        Not abstract, so that a person's rater of one's own that only rates keeps working;
+        the terminal and the web rater override it.
+
+        Args:
+            first: A batch of one rollout, shown first (left).
+            second: A batch of one rollout, shown second (right).
+            query: Which question it is (``rollout_id`` and ``second_rollout_id`` set).
+            store: The run's store, where the rater may commit the answer itself
+                (:meth:`~rewardgp.raters.store.RatingStore.answer_comparison`).
+        """
+        raise NotImplementedError(
+            f"{type(self).__name__} does not compare rollouts (it only rates them): implement "
+            "ask_comparison(first, second, query) to ask for comparisons"
+        )
+
+    def compare(self, first: Rollouts, second: Rollouts) -> Tensor:
+        """``n`` answers, asking about each pair in turn (``nan`` where skipped)."""
+        answers = []
+        for j in range(len(first)):
+            self._local_questions += 1
+            query = Query(
+                query_id=self._local_questions,
+                rollout_id=2 * j,
+                second_rollout_id=2 * j + 1,
+                iteration=0,
+                kind="query",
+                number=self._local_questions,
+            )
+            answers.append(self.ask_comparison(first[j : j + 1], second[j : j + 1], query))
+        return torch.tensor(answers, dtype=torch.float64)
+
     def rate(self, rollouts: Rollouts) -> Tensor:
         """``n`` ratings, asking about each rollout in turn (``nan`` where skipped)."""
         values = []

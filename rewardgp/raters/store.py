@@ -47,17 +47,14 @@ Tables:
 
 from __future__ import annotations
 
-import hashlib
 import io
 import json
 import math
-import operator
 import os
 import sqlite3
-import struct
 import threading
 import time
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -65,99 +62,11 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from rewardgp.raters.feedback import KINDS, Query, Rating
+from rewardgp.raters import schema
+from rewardgp.raters.feedback import COMPARISON_ANSWERS, KINDS, Comparison, Query, Rating
+from rewardgp.raters.schema import COLUMNS, KEYS, SCHEMA_VERSION, checksum_holds, insert, typed_select
 from rewardgp.tasks.base import Rollouts
 
-SCHEMA_VERSION = 2
-
-_SCHEMA = """
-CREATE TABLE meta (
-    key TEXT PRIMARY KEY,
-    value TEXT NOT NULL,
-    checksum TEXT
-);
-CREATE TABLE rollouts (
-    rollout_id INTEGER PRIMARY KEY,
-    iteration INTEGER NOT NULL,
-    outcome TEXT NOT NULL,
-    context TEXT,
-    parameters TEXT,
-    path BLOB,
-    path_shape TEXT,
-    checksum TEXT
-);
-CREATE TABLE renderings (
-    rollout_id INTEGER PRIMARY KEY REFERENCES rollouts(rollout_id),
-    file TEXT NOT NULL,
-    media_type TEXT NOT NULL,
-    created REAL NOT NULL,
-    checksum TEXT
-);
-CREATE TABLE queries (
-    query_id INTEGER PRIMARY KEY AUTOINCREMENT,
-    rollout_id INTEGER NOT NULL UNIQUE REFERENCES rollouts(rollout_id),
-    iteration INTEGER NOT NULL,
-    kind TEXT NOT NULL,
-    acquisition_value REAL,
-    ratio REAL,
-    asked REAL NOT NULL,
-    status TEXT NOT NULL CHECK (status IN ('open', 'answered', 'skipped')),
-    checksum TEXT
-);
-CREATE TABLE ratings (
-    rating_id INTEGER PRIMARY KEY AUTOINCREMENT,
-    query_id INTEGER NOT NULL UNIQUE REFERENCES queries(query_id),
-    rollout_id INTEGER NOT NULL,
-    value REAL,
-    rater TEXT NOT NULL,
-    time REAL NOT NULL,
-    rater_state BLOB,
-    checksum TEXT
-);
-"""
-
-# Each table's columns (without the checksum) in their declared order, with the storage class
-# SQLite keeps a non-NULL value in; the checksum covers exactly these.
-_COLUMNS: dict[str, tuple[tuple[str, str], ...]] = {
-    "meta": (("key", "text"), ("value", "text")),
-    "rollouts": (
-        ("rollout_id", "integer"),
-        ("iteration", "integer"),
-        ("outcome", "text"),
-        ("context", "text"),
-        ("parameters", "text"),
-        ("path", "blob"),
-        ("path_shape", "text"),
-    ),
-    "renderings": (("rollout_id", "integer"), ("file", "text"), ("media_type", "text"), ("created", "real")),
-    "queries": (
-        ("query_id", "integer"),
-        ("rollout_id", "integer"),
-        ("iteration", "integer"),
-        ("kind", "text"),
-        ("acquisition_value", "real"),
-        ("ratio", "real"),
-        ("asked", "real"),
-        ("status", "text"),
-    ),
-    "ratings": (
-        ("rating_id", "integer"),
-        ("query_id", "integer"),
-        ("rollout_id", "integer"),
-        ("value", "real"),
-        ("rater", "text"),
-        ("time", "real"),
-        ("rater_state", "blob"),
-    ),
-}
-_KEYS = {
-    "meta": "key",
-    "rollouts": "rollout_id",
-    "renderings": "rollout_id",
-    "queries": "query_id",
-    "ratings": "rating_id",
-}
-_GENERATED = {"queries": "query_id", "ratings": "rating_id"}  # AUTOINCREMENT: SQLite picks the id
 _SQLITE_HEADER = b"SQLite format 3\x00"
 
 
@@ -194,6 +103,18 @@ def _none_to_nan(x: float | None) -> float:
     return math.nan if x is None else float(x)
 
 
+def comparison_code(value: Any, *, query_id: Any = None) -> float:
+    """``value`` as a comparison's answer code (1, -1, 0, or ``nan``: skipped), or a ``ValueError``."""
+    where = "" if query_id is None else f" for query {query_id}"
+    ok = isinstance(value, int | float) and not isinstance(value, bool)
+    if not ok or not (math.isnan(value) or value in COMPARISON_ANSWERS):
+        raise ValueError(
+            "a comparison's answer must be 1 (first better), -1 (second better), 0 (about equal) or nan "
+            f"(skipped); got {value!r}{where}"
+        )
+    return float(value)
+
+
 def _floats(t: Tensor) -> str:
     return json.dumps([float(v) for v in t.detach().cpu().double().reshape(-1).tolist()])
 
@@ -206,98 +127,6 @@ def _state_bytes(state: Any) -> bytes:
 
 def _state_from_bytes(data: bytes) -> Any:
     return torch.load(io.BytesIO(data), weights_only=True)
-
-
-# ---------------------------------------------------------------------- checksums
-def _checksum(table: str, cells: Iterable[tuple[str, Any]]) -> str:
-    """SHA-256 (hex) of a row: its table and each column's storage class and value, length-prefixed.
-
-    ``cells`` are ``(storage class, value)`` pairs in the table's column order, as SQLite's
-    ``typeof()`` names them; text may come as ``str`` or as its UTF-8 bytes.
-    """
-    digest = hashlib.sha256(table.encode())
-    for storage, value in cells:
-        if storage == "null":
-            data = b""
-        elif storage == "integer":
-            data = str(int(value)).encode()
-        elif storage == "real":
-            data = struct.pack("<d", float(value) + 0.0)  # SQLite keeps -0.0 as 0.0
-        elif storage == "text":
-            data = value if isinstance(value, bytes) else str(value).encode()
-        else:
-            data = bytes(value)
-        digest.update(storage[0].encode() + len(data).to_bytes(8, "little") + data)
-    return digest.hexdigest()
-
-
-def _normalised(table: str, row: dict[str, Any]) -> list[Any]:
-    """The row's values in column order, as SQLite will return them (``nan`` -> ``NULL``)."""
-    values = []
-    for column, storage in _COLUMNS[table]:
-        value = row.get(column)
-        if value is None or (isinstance(value, float) and math.isnan(value)):
-            value = None
-        elif storage == "integer":
-            value = operator.index(value)
-        elif storage == "real":
-            value = float(value)
-        elif storage == "text":
-            if not isinstance(value, str):
-                raise TypeError(f"{table}.{column} takes text; got {type(value).__name__}")
-        else:
-            value = bytes(value)
-        values.append(value)
-    return values
-
-
-def _row_checksum(table: str, values: Sequence[Any]) -> str:
-    cells = (("null" if v is None else storage, v) for v, (_, storage) in zip(values, _COLUMNS[table], strict=True))
-    return _checksum(table, cells)
-
-
-def _typed_select(table: str, *, lead: str | None = None) -> str:
-    """``SELECT key, checksum, typeof(c1), c1, ...``: what a checksum is verified from."""
-    typed = ", ".join(f"typeof({column}), {column}" for column, _ in _COLUMNS[table])
-    return f"SELECT {lead or _KEYS[table]}, checksum, {typed} FROM {table}"
-
-
-def _typed_cells(row: Sequence[Any]) -> list[tuple[str, Any]]:
-    """The ``(storage class, value)`` pairs of a row read with :func:`_typed_select`."""
-    return [(t.decode() if isinstance(t, bytes) else t, v) for t, v in zip(row[2::2], row[3::2], strict=True)]
-
-
-def _stored_checksum_holds(table: str, row: Sequence[Any]) -> bool:
-    stored = row[1].decode(errors="replace") if isinstance(row[1], bytes) else row[1]
-    return stored == _checksum(table, _typed_cells(row))
-
-
-def _insert(c: sqlite3.Connection, table: str, row: dict[str, Any], *, replace: bool = False) -> int:
-    """Insert (or replace) one row with its checksum; returns its rowid."""
-    verb = "INSERT OR REPLACE" if replace else "INSERT"
-    columns = [column for column, _ in _COLUMNS[table]]
-    values = _normalised(table, row)
-    generated = _GENERATED.get(table)
-    if generated is not None and row.get(generated) is None:  # the id is known only once inserted
-        keep = [j for j, column in enumerate(columns) if column != generated]
-        cur = c.execute(
-            f"{verb} INTO {table} ({', '.join(columns[j] for j in keep)}) VALUES ({', '.join('?' * len(keep))})",
-            [values[j] for j in keep],
-        )
-        values[columns.index(generated)] = cur.lastrowid
-        c.execute(f"UPDATE {table} SET checksum = ? WHERE rowid = ?", (_row_checksum(table, values), cur.lastrowid))
-        return int(cur.lastrowid)
-    cur = c.execute(
-        f"{verb} INTO {table} ({', '.join(columns)}, checksum) VALUES ({', '.join('?' * (len(columns) + 1))})",
-        [*values, _row_checksum(table, values)],
-    )
-    return int(cur.lastrowid)
-
-
-def _schema_digest(c: sqlite3.Connection) -> str:
-    """SHA-256 of the store's table and index definitions (``sqlite_master``), kept in meta ``schema_checksum``."""
-    rows = c.execute("SELECT type, name, tbl_name, sql FROM sqlite_master ORDER BY type, name").fetchall()
-    return _checksum("sqlite_master", (("null" if v is None else "text", v) for row in rows for v in row))
 
 
 # ---------------------------------------------------------------------- opening
@@ -329,11 +158,7 @@ def _create(path: Path) -> None:
     conn = _connect(partial)
     try:
         conn.execute("BEGIN IMMEDIATE")
-        for statement in _SCHEMA.split(";"):
-            if statement.strip():
-                conn.execute(statement)
-        _insert(conn, "meta", {"key": "schema_version", "value": json.dumps(SCHEMA_VERSION)})
-        _insert(conn, "meta", {"key": "schema_checksum", "value": json.dumps(_schema_digest(conn))})
+        schema.create(conn)
         conn.execute("COMMIT")
     finally:
         conn.close()
@@ -397,6 +222,8 @@ class RatingStore:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._lock = threading.RLock()
         self._conn: sqlite3.Connection | None = None
+        self.migrated_from: int | None = None
+        self.migration_backup: Path | None = None
         if not self.path.exists():
             _create(self.path)
         _check_file(self.path)
@@ -421,6 +248,8 @@ class RatingStore:
         """Check the schema, migrate an old one, and verify the whole file, in one transaction."""
         assert self._conn is not None
         self._conn.text_factory = bytes  # damaged text must not fail to decode before it is reported
+        self._back_up_if_old()
+        self._conn.execute("PRAGMA foreign_keys=OFF")  # a migration rebuilds queries under its answers
         try:
             with self._transaction() as c:
                 try:  # the transaction holds the file: an error here is about its contents, not a lock
@@ -439,7 +268,7 @@ class RatingStore:
                     if "meta" in tables
                     else None
                 )
-                if row is None or not set(_COLUMNS) <= tables:
+                if row is None or not set(schema.TABLES_OF_EVERY_VERSION) <= tables:
                     raise NotAStoreError(
                         f"{self.path} is not a rating store: an SQLite database without the store's tables "
                         f"(it has {sorted(tables) or 'none'}; the main file of a schema-1 store copied without "
@@ -451,14 +280,15 @@ class RatingStore:
                     raise StoreCorruptError(
                         f"{self.path} is damaged: its schema version {row[0]!r} is unreadable"
                     ) from err
-                if version not in (1, SCHEMA_VERSION):
+                if version not in (1, 2, SCHEMA_VERSION):
                     raise StoreMismatchError(
-                        f"{self.path} has schema version {version}; this rewardgp reads version {SCHEMA_VERSION} (and 1)"
+                        f"{self.path} has schema version {version}; this rewardgp reads version {SCHEMA_VERSION} "
+                        "(and migrates 1 and 2)"
                     )
-                if version == 1:
-                    self._migrate_from_1(c)
+                if version != SCHEMA_VERSION:
+                    self._migrate(c, version)
                 recorded = c.execute("SELECT value FROM meta WHERE key = 'schema_checksum'").fetchone()
-                if recorded is None or recorded[0] != json.dumps(_schema_digest(c)).encode():
+                if recorded is None or recorded[0] != json.dumps(schema.schema_digest(c)).encode():
                     raise StoreCorruptError(
                         f"{self.path} is damaged: its table definitions (sqlite_master) were changed in place"
                     )
@@ -466,28 +296,54 @@ class RatingStore:
         finally:
             if self._conn is not None:
                 self._conn.text_factory = str
+                self._conn.execute("PRAGMA foreign_keys=ON")
 
-    def _migrate_from_1(self, c: sqlite3.Connection) -> None:
-        """Schema 1 -> 2: a checksum column on every table, computed for the rows already there."""
-        for table in _COLUMNS:
-            c.execute(f"ALTER TABLE {table} ADD COLUMN checksum TEXT")
-        c.execute("UPDATE meta SET value = ? WHERE key = 'schema_version'", (json.dumps(SCHEMA_VERSION),))
-        c.execute("INSERT INTO meta (key, value) VALUES ('schema_checksum', ?)", (json.dumps(_schema_digest(c)),))
-        for table in _COLUMNS:
-            for row in c.execute(_typed_select(table, lead="rowid")).fetchall():
-                checksum = _checksum(table, _typed_cells(row))
-                c.execute(f"UPDATE {table} SET checksum = ? WHERE rowid = ?", (checksum, row[0]))
+    def _back_up_if_old(self) -> None:
+        """Copy a store of an earlier schema as it is (``ratings.sqlite.schema-2.bak``) before it is migrated.
+
+        Outside the transaction that migrates it (SQLite's backup cannot read a connection that
+        is writing); an earlier backup is never overwritten.
+        """
+        assert self._conn is not None
+        try:
+            row = self._conn.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
+            version = json.loads(row[0]) if row is not None else None
+        except (sqlite3.DatabaseError, ValueError, UnicodeDecodeError):
+            return  # not a store, or a damaged one: the checks in _open say which
+        if version not in (1, 2):
+            return
+        backup = self.path.with_name(f"{self.path.name}.schema-{version}.bak")
+        n = 1
+        while backup.exists():
+            backup = self.path.with_name(f"{self.path.name}.schema-{version}.{n}.bak")
+            n += 1
+        partial = backup.with_name(f".{backup.name}.partial")
+        dest = sqlite3.connect(partial, isolation_level=None)
+        try:
+            self._conn.backup(dest)
+        finally:
+            dest.close()
+        os.replace(partial, backup)
+        self.migration_backup = backup
+
+    def _migrate(self, c: sqlite3.Connection, version: int) -> None:
+        """Migrate a store of schema ``version`` in this transaction (:func:`rewardgp.raters.schema.migrate`)."""
+        self.migrated_from = version
+        try:
+            schema.migrate(c, version)
+        except schema.MigrationError as err:
+            where = "; ".join(f"{t} {KEYS[t]} " + ", ".join(map(str, keys)) for t, keys in err.rows.items())
+            raise StoreCorruptError(
+                f"{self.path} (schema {version}) is corrupt and was not migrated: {err}{': ' + where if where else ''}. "
+                "Restore the store from a copy (RatingStore.backup)",
+                rows=err.rows,
+            ) from err
 
     def _verify(self, c: sqlite3.Connection) -> None:
         """Every row's checksum against its columns, one pass over each table."""
-        bad: dict[str, list[Any]] = {}
-        for table in _COLUMNS:
-            for row in c.execute(_typed_select(table)):
-                if not _stored_checksum_holds(table, row):
-                    key = row[0].decode(errors="replace") if isinstance(row[0], bytes) else row[0]
-                    bad.setdefault(table, []).append(key)
+        bad = schema.bad_rows(c)
         if bad:
-            where = "; ".join(f"{table} {_KEYS[table]} " + ", ".join(map(str, keys)) for table, keys in bad.items())
+            where = "; ".join(f"{table} {KEYS[table]} " + ", ".join(map(str, keys)) for table, keys in bad.items())
             count = sum(len(keys) for keys in bad.values())
             rows = f"{count} rows no longer match their" if count > 1 else "1 row no longer matches its"
             raise StoreCorruptError(
@@ -563,19 +419,19 @@ class RatingStore:
 
     def _update(self, c: sqlite3.Connection, table: str, key: Any, changes: dict[str, Any]) -> None:
         """Change some columns of one row, checking its checksum first and writing the new one."""
-        row = c.execute(_typed_select(table) + f" WHERE {_KEYS[table]} = ?", (key,)).fetchone()
-        if not _stored_checksum_holds(table, row):
+        row = c.execute(typed_select(table) + f" WHERE {KEYS[table]} = ?", (key,)).fetchone()
+        if not checksum_holds(table, row):
             raise StoreCorruptError(
-                f"{self.path} is corrupt: {table} {_KEYS[table]} {key} no longer matches its checksum",
+                f"{self.path} is corrupt: {table} {KEYS[table]} {key} no longer matches its checksum",
                 rows={table: [key]},
             )
-        columns = [column for column, _ in _COLUMNS[table]]
-        values = _normalised(table, {**dict(zip(columns, row[3::2], strict=True)), **changes})
+        columns = [column for column, _ in COLUMNS[table]]
+        values = schema.normalised(table, {**dict(zip(columns, row[3::2], strict=True)), **changes})
         sets = ", ".join(f"{column} = ?" for column in changes)
         new = [values[columns.index(column)] for column in changes]
         c.execute(
-            f"UPDATE {table} SET {sets}, checksum = ? WHERE {_KEYS[table]} = ?",
-            (*new, _row_checksum(table, values), key),
+            f"UPDATE {table} SET {sets}, checksum = ? WHERE {KEYS[table]} = ?",
+            (*new, schema.row_checksum(table, values), key),
         )
 
     # ------------------------------------------------------------------ meta
@@ -588,7 +444,7 @@ class RatingStore:
         """Store a JSON-serialisable ``value`` under ``key`` (replacing any previous one)."""
         text = json.dumps(value, sort_keys=True)
         with self._transaction() as c:
-            _insert(c, "meta", {"key": key, "value": text}, replace=True)
+            insert(c, "meta", {"key": key, "value": text}, replace=True)
 
     def bind_run(self, *, config: dict[str, Any], seed: int, iterations: int) -> None:
         """Record which run this store belongs to, or check that it is that run.
@@ -653,7 +509,7 @@ class RatingStore:
                 rid, it, outcome = row["rollout_id"], row["iteration"], row["outcome"]
                 old = c.execute("SELECT iteration, outcome FROM rollouts WHERE rollout_id = ?", (rid,)).fetchone()
                 if old is None:
-                    _insert(c, "rollouts", row)
+                    insert(c, "rollouts", row)
                     continue
                 same = old[0] == it and torch.allclose(
                     torch.tensor(json.loads(old[1]), dtype=torch.float64),
@@ -697,7 +553,7 @@ class RatingStore:
         """Record where a rollout's animation was written (replacing an earlier one)."""
         with self._transaction() as c:
             row = {"rollout_id": int(rollout_id), "file": str(file), "media_type": media_type, "created": time.time()}
-            _insert(c, "renderings", row, replace=True)
+            insert(c, "renderings", row, replace=True)
 
     def rendering(self, rollout_id: int) -> tuple[Path, str] | None:
         """``(file, media_type)`` of a rollout's recorded animation, or ``None``."""
@@ -717,6 +573,7 @@ class RatingStore:
             asked=row["asked"],
             acquisition_value=_none_to_nan(row["acquisition_value"]),
             ratio=_none_to_nan(row["ratio"]),
+            second_rollout_id=row["second_rollout_id"],
         )
 
     def open_query(
@@ -739,7 +596,9 @@ class RatingStore:
         with self._transaction() as c:
             if c.execute("SELECT 1 FROM rollouts WHERE rollout_id = ?", (int(rollout_id),)).fetchone() is None:
                 raise StoreMismatchError(f"rollout {rollout_id} was never recorded in {self.path}; record it first")
-            row = c.execute("SELECT * FROM queries WHERE rollout_id = ?", (int(rollout_id),)).fetchone()
+            row = c.execute(
+                "SELECT * FROM queries WHERE rollout_id = ? AND second_rollout_id IS NULL", (int(rollout_id),)
+            ).fetchone()
             if row is None:
                 question = {
                     "rollout_id": int(rollout_id),
@@ -750,8 +609,10 @@ class RatingStore:
                     "asked": time.time(),
                     "status": "open",
                 }
-                _insert(c, "queries", question)
-                row = c.execute("SELECT * FROM queries WHERE rollout_id = ?", (int(rollout_id),)).fetchone()
+                insert(c, "queries", question)
+                row = c.execute(
+                    "SELECT * FROM queries WHERE rollout_id = ? AND second_rollout_id IS NULL", (int(rollout_id),)
+                ).fetchone()
             elif row["iteration"] != int(iteration) or row["kind"] != kind:
                 raise StoreMismatchError(
                     f"rollout {rollout_id} was asked about in iteration {row['iteration']} ({row['kind']!r}); "
@@ -849,11 +710,18 @@ class RatingStore:
         now = time.time()
         with self._transaction() as c:
             for query_id, value in checked:
-                row = c.execute("SELECT rollout_id, status FROM queries WHERE query_id = ?", (query_id,)).fetchone()
+                row = c.execute(
+                    "SELECT rollout_id, status, second_rollout_id FROM queries WHERE query_id = ?", (query_id,)
+                ).fetchone()
                 if row is None:
                     raise QueryClosedError(f"there is no question {query_id}")
                 if row["status"] != "open":
                     raise QueryClosedError(f"question {query_id} is closed (already {row['status']}); nothing changed")
+                if row["second_rollout_id"] is not None:
+                    raise ValueError(
+                        f"question {query_id} asks to compare two rollouts, not to rate one: answer it with "
+                        "answer_comparison (1, -1, 0 or nan); nothing changed"
+                    )
                 skipped = math.isnan(value)
                 self._update(c, "queries", query_id, {"status": "skipped" if skipped else "answered"})
                 answer = {
@@ -864,7 +732,7 @@ class RatingStore:
                     "time": now,
                     "rater_state": state,
                 }
-                _insert(c, "ratings", answer)
+                insert(c, "ratings", answer)
         return [self.rating(q) for q, _ in checked]
 
     _RATING_SQL = (
@@ -898,8 +766,12 @@ class RatingStore:
         return [self._rating_from_row(r) for r in self._read(self._RATING_SQL + " ORDER BY r.query_id")]
 
     def rater_state(self, query_id: int) -> Any:
-        """The rater state recorded with the answer to ``query_id`` (``None`` if none)."""
-        rows = self._read("SELECT rater_state FROM ratings WHERE query_id = ?", (int(query_id),))
+        """The rater state recorded with the answer to ``query_id``, a rating or a comparison (``None`` if none)."""
+        rows = self._read(
+            "SELECT rater_state FROM ratings WHERE query_id = ?1 UNION ALL "
+            "SELECT rater_state FROM comparisons WHERE query_id = ?1",
+            (int(query_id),),
+        )
         return None if not rows or rows[0][0] is None else _state_from_bytes(rows[0][0])
 
     def training_data(self) -> tuple[Tensor, Tensor]:
@@ -948,6 +820,243 @@ class RatingStore:
                     f"the store {self.path} holds a rating of rollout {r.rollout_id} (iteration {r.iteration}) "
                     "that the checkpoint lacks: the checkpoint does not belong to this store"
                 )
+
+    # ------------------------------------------------------------------ comparisons
+    def open_comparison(
+        self,
+        first_id: int,
+        second_id: int,
+        *,
+        iteration: int,
+        kind: str,
+        acquisition_value: float = math.nan,
+        ratio: float = math.nan,
+    ) -> Query:
+        """The question "which of ``first_id`` and ``second_id`` is better?" of this iteration: opened now,
+        or the one asked before (a resumed run).
+
+        A pair is asked at most once per iteration, in its order (``(a, b)`` and ``(b, a)``
+        are two questions: they are shown differently).
+
+        Raises:
+            ValueError: If ``kind`` is unknown or the two ids are the same.
+            StoreMismatchError: If a rollout is unknown to the store, or the pair was asked
+                about in this iteration for another reason.
+        """
+        first_id, second_id, iteration = int(first_id), int(second_id), int(iteration)
+        if kind not in KINDS:
+            raise ValueError(f"kind must be one of {KINDS}; got {kind!r}")
+        if first_id == second_id:
+            raise ValueError(f"a comparison needs two different rollouts; got {first_id} twice")
+        find = "SELECT * FROM queries WHERE iteration = ? AND rollout_id = ? AND second_rollout_id = ?"
+        with self._transaction() as c:
+            for rid in (first_id, second_id):
+                if c.execute("SELECT 1 FROM rollouts WHERE rollout_id = ?", (rid,)).fetchone() is None:
+                    raise StoreMismatchError(f"rollout {rid} was never recorded in {self.path}; record it first")
+            row = c.execute(find, (iteration, first_id, second_id)).fetchone()
+            if row is None:
+                question = {
+                    "rollout_id": first_id,
+                    "second_rollout_id": second_id,
+                    "iteration": iteration,
+                    "kind": kind,
+                    "acquisition_value": _nan_to_none(acquisition_value),
+                    "ratio": _nan_to_none(ratio),
+                    "asked": time.time(),
+                    "status": "open",
+                }
+                insert(c, "queries", question)
+                row = c.execute(find, (iteration, first_id, second_id)).fetchone()
+            elif row["kind"] != kind:
+                raise StoreMismatchError(
+                    f"rollouts {first_id} and {second_id} were compared in iteration {iteration} ({row['kind']!r}); "
+                    f"the run now asks ({kind!r}): the run diverged from its store"
+                )
+        return self._query_from_row(row)
+
+    def answer_comparison(self, query_id: int, answer: float, *, rater: str, rater_state: Any = None) -> Comparison:
+        """Commit the answer to an open comparison question; durable on return.
+
+        Args:
+            query_id: The question.
+            answer: :data:`~rewardgp.raters.feedback.FIRST_BETTER` (1),
+                :data:`~rewardgp.raters.feedback.SECOND_BETTER` (-1),
+                :data:`~rewardgp.raters.feedback.ABOUT_EQUAL` (0), or ``nan`` (skipped).
+            rater: Who answered.
+            rater_state: The rater's ``state_dict()`` after the answer, or ``None``.
+
+        Raises:
+            QueryClosedError: If the question is unknown, already answered or skipped.
+            ValueError: If ``answer`` is not one of the codes, or the question asks for a rating;
+                nothing is changed.
+        """
+        return self.answer_comparisons([(query_id, answer)], rater=rater, rater_state=rater_state)[0]
+
+    def answer_comparisons(
+        self, answers: Sequence[tuple[int, float]], *, rater: str, rater_state: Any = None
+    ) -> list[Comparison]:
+        """Commit several comparison answers in one transaction (all or none); see :meth:`answer_comparison`."""
+        checked = [(int(query_id), comparison_code(value, query_id=query_id)) for query_id, value in answers]
+        state = None if rater_state is None else _state_bytes(rater_state)
+        now = time.time()
+        with self._transaction() as c:
+            for query_id, value in checked:
+                row = c.execute(
+                    "SELECT rollout_id, second_rollout_id, status FROM queries WHERE query_id = ?", (query_id,)
+                ).fetchone()
+                if row is None:
+                    raise QueryClosedError(f"there is no question {query_id}")
+                if row["status"] != "open":
+                    raise QueryClosedError(f"question {query_id} is closed (already {row['status']}); nothing changed")
+                if row["second_rollout_id"] is None:
+                    raise ValueError(
+                        f"question {query_id} asks to rate one rollout, not to compare two: answer it with "
+                        "answer (a rating); nothing changed"
+                    )
+                skipped = math.isnan(value)
+                self._update(c, "queries", query_id, {"status": "skipped" if skipped else "answered"})
+                answer = {
+                    "query_id": query_id,
+                    "first_id": row["rollout_id"],
+                    "second_id": row["second_rollout_id"],
+                    "answer": None if skipped else value,
+                    "rater": rater,
+                    "time": now,
+                    "rater_state": state,
+                }
+                insert(c, "comparisons", answer)
+        return [self.comparison(q) for q, _ in checked]
+
+    _COMPARISON_SQL = (
+        "SELECT c.query_id, c.first_id, c.second_id, q.iteration, q.kind, c.answer, c.rater, c.time,"
+        " a.outcome, b.outcome, q.acquisition_value, q.ratio"
+        " FROM comparisons c JOIN queries q ON q.query_id = c.query_id"
+        " JOIN rollouts a ON a.rollout_id = c.first_id JOIN rollouts b ON b.rollout_id = c.second_id"
+    )
+
+    @staticmethod
+    def _comparison_from_row(row: sqlite3.Row) -> Comparison:
+        return Comparison(
+            query_id=row[0],
+            first_id=row[1],
+            second_id=row[2],
+            iteration=row[3],
+            kind=row[4],
+            answer=_none_to_nan(row[5]),
+            rater=row[6],
+            time=row[7],
+            first_outcome=tuple(json.loads(row[8])),
+            second_outcome=tuple(json.loads(row[9])),
+            acquisition_value=_none_to_nan(row[10]),
+            ratio=_none_to_nan(row[11]),
+        )
+
+    def comparison(self, query_id: int) -> Comparison | None:
+        """The answer to comparison question ``query_id``, or ``None`` while it is open (or unknown)."""
+        rows = self._read(self._COMPARISON_SQL + " WHERE c.query_id = ?", (int(query_id),))
+        return self._comparison_from_row(rows[0]) if rows else None
+
+    def comparisons(self) -> list[Comparison]:
+        """Every answer to a comparison question, in the order answered (skipped ones with ``nan``)."""
+        return [self._comparison_from_row(r) for r in self._read(self._COMPARISON_SQL + " ORDER BY c.comparison_id")]
+
+    def comparison_data(self) -> tuple[Tensor, Tensor, Tensor]:
+        """``(first outcomes m x d, second outcomes m x d, answers m)``, float64, of every answered
+        (not skipped) comparison, in the order answered; answers are the codes 1, -1, 0."""
+        answered = [c for c in self.comparisons() if not c.skipped]
+        if not answered:
+            empty = torch.empty(0, 0, dtype=torch.float64)
+            return empty, empty.clone(), torch.empty(0, dtype=torch.float64)
+        return (
+            torch.tensor([c.first_outcome for c in answered], dtype=torch.float64),
+            torch.tensor([c.second_outcome for c in answered], dtype=torch.float64),
+            torch.tensor([c.answer for c in answered], dtype=torch.float64),
+        )
+
+    def record_comparisons(self, answers: Sequence[Comparison], *, origins: Sequence[str] | None = None) -> int:
+        """Record comparisons answered elsewhere (another store's export) with their rollouts' outcomes.
+
+        All or none, in one transaction, with the checks of :meth:`record_answers`: each answer
+        must pass :meth:`Comparison.validate` with outcomes of the store's dimension; a rollout
+        already in the store must have the same outcome, and the same question (iteration and
+        pair) answered there the same answer (it is then not added again).
+
+        Returns:
+            How many answers were new.
+
+        Raises:
+            ValueError: Naming the answer's origin and the field; nothing is changed.
+        """
+        answers = list(answers)
+        origins = [f"comparison {i}" for i in range(len(answers))] if origins is None else list(origins)
+        if len(origins) != len(answers):
+            raise ValueError(f"origins must have length {len(answers)} like answers; got {len(origins)}")
+        for r, origin in zip(answers, origins, strict=True):
+            try:
+                r.validate()
+            except ValueError as err:
+                raise ValueError(f"{origin}, {err}; nothing was changed") from err
+        added = 0
+        with self._transaction() as c:
+            first = c.execute("SELECT outcome FROM rollouts LIMIT 1").fetchone()
+            dimension = len(json.loads(first[0])) if first is not None else None
+            for r, origin in zip(answers, origins, strict=True):
+                dimension = len(r.first_outcome) if dimension is None else dimension
+                for name, rid, outcome in (
+                    ("first_outcome", r.first_id, r.first_outcome),
+                    ("second_outcome", r.second_id, r.second_outcome),
+                ):
+                    if len(outcome) != dimension:
+                        raise ValueError(
+                            f"{origin}, field {name!r}: {len(outcome)} features, but the outcomes in {self.path} "
+                            f"have {dimension}; nothing was changed"
+                        )
+                    old = c.execute("SELECT outcome FROM rollouts WHERE rollout_id = ?", (rid,)).fetchone()
+                    if old is None:
+                        row = {"rollout_id": rid, "iteration": r.iteration, "outcome": json.dumps(list(outcome))}
+                        insert(c, "rollouts", row)
+                    elif tuple(json.loads(old[0])) != tuple(float(v) for v in outcome):
+                        raise ValueError(
+                            f"{origin}, field {name!r}: rollout {rid} has another outcome in the store "
+                            f"{self.path}; nothing was changed"
+                        )
+                q = c.execute(
+                    "SELECT q.query_id, q.status, c.answer FROM queries q LEFT JOIN comparisons c"
+                    " ON c.query_id = q.query_id WHERE q.iteration = ? AND q.rollout_id = ? AND q.second_rollout_id = ?",
+                    (r.iteration, r.first_id, r.second_id),
+                ).fetchone()
+                if q is not None:
+                    same = q["status"] != "open" and ((q["answer"] is None and r.skipped) or q["answer"] == r.answer)
+                    if not same:
+                        stored = "open" if q["status"] == "open" else _none_to_nan(q["answer"])
+                        raise ValueError(
+                            f"{origin}, field 'answer': rollouts {r.first_id} and {r.second_id} (iteration "
+                            f"{r.iteration}) are compared {r.answer} here but {stored} in the store {self.path}; "
+                            "nothing was changed"
+                        )
+                    continue
+                question = {
+                    "rollout_id": r.first_id,
+                    "second_rollout_id": r.second_id,
+                    "iteration": r.iteration,
+                    "kind": r.kind,
+                    "acquisition_value": _nan_to_none(r.acquisition_value),
+                    "ratio": _nan_to_none(r.ratio),
+                    "asked": r.time,
+                    "status": "skipped" if r.skipped else "answered",
+                }
+                query_id = insert(c, "queries", question)
+                answer = {
+                    "query_id": query_id,
+                    "first_id": r.first_id,
+                    "second_id": r.second_id,
+                    "answer": r.answer,
+                    "rater": r.rater,
+                    "time": r.time,
+                }
+                insert(c, "comparisons", answer)
+                added += 1
+        return added
 
     # ------------------------------------------------------------------ answers from elsewhere
     def record_answers(self, answers: Sequence[Rating], *, origins: Sequence[str] | None = None) -> int:
@@ -1001,7 +1110,7 @@ class RatingStore:
                 old = c.execute("SELECT outcome FROM rollouts WHERE rollout_id = ?", (r.rollout_id,)).fetchone()
                 if old is None:
                     row = {"rollout_id": r.rollout_id, "iteration": r.iteration, "outcome": json.dumps(list(r.outcome))}
-                    _insert(c, "rollouts", row)
+                    insert(c, "rollouts", row)
                 elif tuple(json.loads(old[0])) != tuple(float(v) for v in r.outcome):
                     raise ValueError(
                         f"{origin}, field 'outcome': rollout {r.rollout_id} has another outcome in the store "
@@ -1009,7 +1118,7 @@ class RatingStore:
                     )
                 q = c.execute(
                     "SELECT q.query_id, q.status, r.value FROM queries q LEFT JOIN ratings r ON r.query_id = q.query_id"
-                    " WHERE q.rollout_id = ?",
+                    " WHERE q.rollout_id = ? AND q.second_rollout_id IS NULL",
                     (r.rollout_id,),
                 ).fetchone()
                 if q is not None:
@@ -1033,7 +1142,7 @@ class RatingStore:
                     "asked": r.time,
                     "status": "skipped" if skipped else "answered",
                 }
-                query_id = _insert(c, "queries", question)
+                query_id = insert(c, "queries", question)
                 answer = {
                     "query_id": query_id,
                     "rollout_id": r.rollout_id,
@@ -1041,7 +1150,7 @@ class RatingStore:
                     "rater": r.rater,
                     "time": r.time,
                 }
-                _insert(c, "ratings", answer)
+                insert(c, "ratings", answer)
                 added += 1
         return added
 
@@ -1049,6 +1158,6 @@ class RatingStore:
     def snapshot(self) -> dict[str, list[tuple]]:
         """Every table's rows (without timestamps' precision loss): to check that nothing changed."""
         out = {}
-        for table in ("meta", "rollouts", "renderings", "queries", "ratings"):
+        for table in COLUMNS:
             out[table] = [tuple(r) for r in self._read(f"SELECT * FROM {table} ORDER BY rowid")]
         return out
