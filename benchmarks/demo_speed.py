@@ -53,11 +53,12 @@ class Clock:
         self.cpu: dict[str, float] = {}
         self.wall: dict[str, float] = {}
         self.calls: dict[str, int] = {}
+        self.enabled = True
         self._depth = 0
 
     def wrap(self, part: str, fn: Callable[..., Any]) -> Callable[..., Any]:
         def timed(*args: Any, **kwargs: Any) -> Any:
-            if self._depth:  # a part inside another counts to the outer one
+            if self._depth or not self.enabled:  # a part inside another counts to the outer one
                 return fn(*args, **kwargs)
             self._depth += 1
             cpu, wall = time.process_time(), time.perf_counter()
@@ -130,6 +131,7 @@ def demo_run(rule: gp.RefitRule, *, iterations: int) -> dict[str, Any]:
     original = experiment.run_learner
 
     def run_learner(*args: Any, **kwargs: Any) -> Any:
+        clock.enabled = not stages  # the parts of the learner's stage only, not the oracle's
         cpu, wall = time.process_time(), time.perf_counter()
         try:
             return original(*args, **kwargs)
@@ -141,7 +143,6 @@ def demo_run(rule: gp.RefitRule, *, iterations: int) -> dict[str, Any]:
         experiment.run_learner = run_learner
         try:
             with timed_parts(clock):
-                # only the learner's stage is split into parts: the oracle runs after it
                 result = experiment.run(config)
         finally:
             experiment.run_learner = original
