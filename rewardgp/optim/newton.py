@@ -24,6 +24,7 @@ Derivatives = Callable[[Tensor], tuple[Tensor, Tensor, Tensor]]
 
 _ARMIJO = 1e-4  # sufficient decrease: f(x + t s) <= f(x) + c t g^T s
 _BACKTRACKS = 40  # halvings of the step before giving up on a descent direction
+_ROUNDING_CHECK = 4  # iterations before a problem may stop on a decrement at rounding (float32)
 _DAMPING = 1e-10  # Levenberg damping, relative to the largest curvature, of a singular Hessian
 
 
@@ -51,9 +52,9 @@ def newton(
         x0: ``b x d`` starting points.
         max_iter: Newton iterations.
         tolerance_grad: Stop when the largest gradient entry is below this.
-        max_step: The largest change of any coordinate in one step (the step is scaled
-            down to it), for problems whose curvature can vanish (an infinite step); ``None``
-            for no limit.
+        max_step: The largest change of any coordinate in a step that the line search
+            rejected (the step is scaled down to it before it is halved), for problems whose
+            curvature can vanish (a huge step); ``None`` for no limit.
 
     Returns:
         An :class:`OptimizeResult` whose ``params["x"]`` is the ``b x d`` solution and whose
@@ -74,34 +75,42 @@ def newton(
         if not bool((torch.isfinite(f) & torch.isfinite(g).all(-1)).all()):
             return _result(x, f, values, 0, False, "non-finite objective at the start")
         slack = rounding * f.abs().clamp_min(1.0)  # value changes below this are rounding
-        flat = -rounding * slack
+        flat = rounding * slack
         while True:
-            step = _direction(h, g)
-            if max_step is not None:
-                longest = step.abs().amax(-1, keepdim=True)
-                step = step * (max_step / longest).clamp_max(1.0)
-            slope = (g * step).sum(-1)  # minus the Newton decrement
-            if not bool(((g.abs().amax(-1) > tolerance_grad) & (slope < flat)).any()):
-                gmax = float(g.abs().max())
-                reason, converged = f"converged (largest gradient {gmax:.2e}, tolerance {tolerance_grad:.0e})", True
+            newton_step = _solve(h, g)  # the step is minus this
+            decrement = (g * newton_step).sum(-1)  # g^T H^{-1} g
+            gmax = float(g.abs().max())
+            if gmax <= tolerance_grad:
+                reason, converged = f"gradient below tolerance ({gmax:.2e} <= {tolerance_grad:.0e})", True
+                break
+            if iterations >= _ROUNDING_CHECK and not bool(
+                ((g.abs().amax(-1) > tolerance_grad) & (decrement > flat)).any()
+            ):
+                reason, converged = "each problem's gradient below tolerance or its Newton decrement at rounding", True
                 break
             if iterations >= max_iter:
                 break
             iterations += 1
-            x_try = x + step
+            x_try = x - newton_step
             f_try, g_try, h_try = derivatives(x_try)
             values.append(f_try)
-            accept = f_try <= torch.add(f + slack, slope, alpha=_ARMIJO)  # NaN is never accepted
+            accept = f_try <= torch.add(f + slack, decrement, alpha=-_ARMIJO)  # NaN is never accepted
             if not bool(accept.all()):
-                t = torch.ones_like(f)
+                keep = accept
+                if max_step is not None:  # a step that went too far is first cut to max_step
+                    longest = newton_step.abs().amax(-1, keepdim=True)
+                    newton_step = newton_step / (longest / max_step).clamp_min(1.0)
+                    decrement = (g * newton_step).sum(-1)
+                    keep = accept | (longest.squeeze(-1) > max_step)
+                t = torch.where(keep, 1.0, 0.5).to(f)
                 for _ in range(_BACKTRACKS):
-                    t = torch.where(accept, t, 0.5 * t)
-                    x_try = x + t.unsqueeze(-1) * step
+                    x_try = x - t.unsqueeze(-1) * newton_step
                     f_try, g_try, h_try = derivatives(x_try)
                     values.append(f_try)
-                    accept = f_try <= f + slack + _ARMIJO * t * slope
+                    accept = f_try <= f + slack - _ARMIJO * t * decrement
                     if bool(accept.all()):
                         break
+                    t = torch.where(accept, t, 0.5 * t)
                 else:
                     reason = "line search found no decrease"
                     break
@@ -109,11 +118,11 @@ def newton(
     return _result(x, f, values, iterations, converged, reason)
 
 
-def _direction(h: Tensor, g: Tensor) -> Tensor:
-    """The Newton step ``-H^{-1} g``, damped where ``H`` is singular."""
+def _solve(h: Tensor, g: Tensor) -> Tensor:
+    """``H^{-1} g``, damped where ``H`` is singular."""
     if h.shape[-1] == 1:  # one variable: a division (zero curvature: a huge step, see max_step)
-        return -g / h[..., 0].clamp_min(torch.finfo(h.dtype).tiny ** 0.5)
-    step, info = torch.linalg.solve_ex(h, g)
+        return g / h[..., 0].clamp_min(torch.finfo(h.dtype).tiny ** 0.5)
+    solution, info = torch.linalg.solve_ex(h, g)
     if bool(info.any()):
         eye = torch.eye(h.shape[-1], dtype=h.dtype, device=h.device)
         mu = _DAMPING * torch.diagonal(h, dim1=-2, dim2=-1).amax(-1).clamp_min(torch.finfo(h.dtype).tiny)
@@ -122,8 +131,8 @@ def _direction(h: Tensor, g: Tensor) -> Tensor:
             if not bool(info.any()):
                 break
             mu = torch.where(info > 0, 100 * mu, mu)
-        step = torch.cholesky_solve(g.unsqueeze(-1), chol).squeeze(-1)
-    return -step
+        solution = torch.cholesky_solve(g.unsqueeze(-1), chol).squeeze(-1)
+    return solution
 
 
 def _result(

@@ -25,7 +25,6 @@ from rewardgp._checks import as_tensor, check_finite
 from rewardgp.optim import OptimizeResult, newton
 from rewardgp.policy.gaussian import LinearGaussianPolicy
 
-_ETA_FLOOR = 1e-8  # the temperature's lower bound on standardised rewards (a greedy update)
 _MAX_STEP = 50.0  # of a Newton step in log eta or in a standardised alpha (a vanishing curvature)
 
 
@@ -98,8 +97,10 @@ def _check_batch(
         raise ValueError(f"REPS needs at least 2 samples; got {n}")
     if epsilon <= 0:
         raise ValueError(f"epsilon must be > 0; got {epsilon}")
-    check_finite("rewards", rewards)
-    check_finite("features", features)
+    if not bool(torch.isfinite(rewards).all()):
+        check_finite("rewards", rewards)
+    if not bool(torch.isfinite(features).all()):
+        check_finite("features", features)
     if log_importance is None:
         return rewards, features, None
     log_importance = as_tensor("log_importance", log_importance, ndim=1).to(rewards)
@@ -135,9 +136,8 @@ def dual_derivatives(
         ``b`` values, ``b x (1 + k)`` gradients and ``b x (1 + k) x (1 + k)`` Hessians in
         ``(eta, alpha)``.
     """
-    eta = eta.unsqueeze(-1)
     phi_hat = torch.exp(log_q) @ features
-    return _derivatives(eta, alpha, rewards, features, log_q, phi_hat, epsilon, torch.ones_like(eta))
+    return _derivatives(eta.unsqueeze(-1), alpha, rewards, features, log_q, epsilon, phi_hat=phi_hat)
 
 
 def _derivatives(
@@ -146,17 +146,23 @@ def _derivatives(
     rewards: Tensor,
     features: Tensor,
     log_q: Tensor | float,
-    phi_hat: Tensor,
     epsilon: float,
-    jacobian: Tensor,
+    *,
+    phi_hat: Tensor | None = None,
+    log_eta: bool = False,
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """:func:`dual_derivatives` in ``(c, alpha)`` where ``eta = eta(c)`` and ``jacobian =
-    deta/dc`` (both ``b x 1``), with the Gauss-Newton-like Hessian ``J H J`` (the dropped
-    term ``g_eta d^2eta/dc^2`` vanishes at the minimum). A float ``log_q`` is a uniform q;
-    empty ``features`` (``k = 0``) skip the operations on them. Written for few operations:
-    at 30-100 samples each costs more in dispatch than in arithmetic."""
+    """:func:`dual_derivatives` (``eta`` is ``b x 1``), written for few tensor operations: at
+    30-100 samples each costs more in dispatch than in arithmetic.
+
+    A float ``log_q`` is a uniform q, ``phi_hat=None`` a zero ``phi_hat`` (features centred by
+    their q-mean), and empty features (``k = 0``) skip the operations on them. With
+    ``log_eta`` the derivatives are in ``(y, alpha)``, ``eta = exp(y)``: ``dg/dy = eta dg/deta``
+    and the Gauss-Newton-like Hessian ``J H J = Cov_p(A, phi) / eta`` (the dropped term
+    ``dg/dy`` vanishes at the minimum, so the convergence stays quadratic).
+    """
     b, (n, k) = eta.shape[0], features.shape
-    u = (rewards if k == 0 else torch.addmm(rewards, alpha, features.T, alpha=-1)) / eta  # A / eta, b x n
+    advantage = rewards if k == 0 else torch.addmm(rewards, alpha, features.mT, alpha=-1)  # b x n
+    u = advantage / eta
     if isinstance(log_q, float):
         z, offset = u, epsilon + log_q
     else:
@@ -165,99 +171,123 @@ def _derivatives(
     w = torch.exp(z - z_max)
     total = w.sum(-1, keepdim=True)
     p = w / total
-    c = torch.log(total) + z_max + offset  # eps + log sum_i q_i exp(A_i / eta), b x 1
-    uj = (u * jacobian).unsqueeze(-1)
-    v = uj if k == 0 else torch.cat([uj, features.expand(b, n, k)], -1)  # b x n x (1 + k)
+    c = torch.log(total) + (z_max + offset)  # eps + log sum_i q_i exp(A_i / eta), b x 1
+    eta_c = eta * c
+    v = (advantage if log_eta else u).unsqueeze(-1)
+    if k:
+        v = torch.cat([v, features.expand(b, n, k)], -1)  # b x n x (1 + k)
     mean = p.unsqueeze(1) @ v  # E_p[v], b x 1 x (1 + k)
     centred = v - mean
     hessian = centred.mT @ ((p / eta).unsqueeze(-1) * centred)
-    gc = jacobian * c
-    gradient = (gc if k == 0 else torch.cat([gc, phi_hat.expand(b, k)], -1)) - mean.squeeze(1)
-    value = (eta * c).squeeze(-1)
-    return (value if k == 0 else value + alpha @ phi_hat), gradient, hessian
+    first = eta_c if log_eta else c
+    value = eta_c.squeeze(-1)
+    if k == 0:
+        return value, first - mean.squeeze(1), hessian
+    if phi_hat is None:
+        gradient = mean.squeeze(1).neg()
+        gradient[:, :1] += first
+        return value, gradient, hessian
+    gradient = torch.cat([first, phi_hat.expand(b, k)], -1) - mean.squeeze(1)
+    return value + alpha @ phi_hat, gradient, hessian
 
 
-def _small_epsilon_start(r: Tensor, free: Tensor, log_q: Tensor | None, epsilon: float) -> Tensor:
-    """``(log eta, alpha)`` of the dual's small-epsilon limit, ``b x (1 + k)``.
+class _StandardDual:
+    """The duals of a ``b x n`` batch of rewards, standardised for :func:`rewardgp.optim.newton`.
 
-    As eta grows, ``g ~ eta eps + E_q[R] + Var_q(A) / (2 eta)``: alpha is the q-weighted least
-    squares fit of the rewards on the (centred) features and ``eta = sd_q(A) / sqrt(2 eps)``.
+    Rewards are standardised per row (the weights are invariant to an affine map of the
+    rewards, with eta and alpha mapped back), constant features are left out (their weight
+    is a flat direction of the dual) and the others are centred by their q-mean and scaled
+    to unit spread (V changes by a constant, which leaves the weights alone, ``phi_hat`` is
+    zero and alpha is O(1)). The variables are ``(y, alpha)``, ``eta = exp(y)``: a
+    multiplicative step in eta keeps it positive and does not overshoot a curvature that
+    grows as eta falls. Where epsilon exceeds the largest KL the samples allow (a greedy
+    update), eta falls until the gradient ``eta (eps - KL)`` is below the tolerance.
     """
-    b, k = r.shape[0], free.shape[1]
-    q = None if log_q is None else torch.exp(log_q)
-    if k:
-        weighted = free.T if q is None else free.T * q
-        gram = weighted @ free + 1e-10 * torch.eye(k, dtype=r.dtype, device=r.device)
-        alpha = torch.linalg.solve(gram, weighted @ r.T).T  # b x k
-        residual = torch.addmm(r, alpha, free.T, alpha=-1)
-    else:
-        alpha, residual = r.new_zeros(b, 0), r
-    variance = (
-        residual.var(-1, correction=0) if q is None else (q * (residual - residual @ q.unsqueeze(-1)) ** 2).sum(-1)
-    )
-    eta = (variance / (2 * epsilon)).sqrt().clamp_min(1e-3)
-    return torch.cat([torch.log(eta).unsqueeze(-1), alpha], -1)
+
+    def __init__(self, rewards: Tensor, features: Tensor, log_q: Tensor | None, epsilon: float) -> None:
+        self.epsilon = epsilon
+        self.log_q = log_q
+        self.shift = rewards.mean(-1, keepdim=True)
+        self.scale = rewards.std(-1, keepdim=True).clamp_min(1e-12)
+        self.r = (rewards - self.shift) / self.scale
+        n, k = features.shape
+        self.uniform_log_q: Tensor | float = -math.log(n) if log_q is None else log_q
+        self.constant = (features == features[:1]).all(0).tolist()
+        self.first_row = features[0]
+        self.kept = [j for j, is_constant in enumerate(self.constant) if not is_constant]
+        if self.kept == list(range(k - len(self.kept), k)):
+            free = features[:, k - len(self.kept) :]  # a view, as for a constant first column
+        else:
+            free = features[:, self.kept]
+        self.centre = free.mean(0) if log_q is None else torch.exp(log_q) @ free
+        self.spread = free.std(0) if free.shape[1] else free.new_ones(0)
+        self.free = (free - self.centre) / self.spread
+
+    def derivatives(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Value, gradient and (Gauss-Newton-like) Hessian in ``(y, alpha)``."""
+        eta = torch.exp(x[:, :1])
+        return _derivatives(eta, x[:, 1:], self.r, self.free, self.uniform_log_q, self.epsilon, log_eta=True)
+
+    def start(self) -> Tensor:
+        """``(y, alpha)`` of the small-epsilon limit, ``b x (1 + k)``.
+
+        As eta grows, ``g ~ eta eps + E_q[R] + Var_q(A) / (2 eta)``: alpha is the q-weighted
+        least-squares fit of the rewards on the features and ``eta = sd_q(A) / sqrt(2 eps)``.
+        """
+        r, free = self.r, self.free
+        if free.shape[1] == 0:
+            residual, alpha = r, None
+        elif self.log_q is None:
+            alpha = torch.linalg.lstsq(free, r.mT).solution.mT
+            residual = torch.addmm(r, alpha, free.mT, alpha=-1)
+        else:
+            root_q = torch.exp(0.5 * self.log_q)
+            alpha = torch.linalg.lstsq(free * root_q.unsqueeze(-1), (r * root_q).mT).solution.mT
+            residual = torch.addmm(r, alpha, free.mT, alpha=-1)
+        if self.log_q is None:
+            variance = residual.var(-1, correction=0, keepdim=True)
+        else:
+            q = torch.exp(self.log_q)
+            variance = (q * (residual - residual @ q.unsqueeze(-1)) ** 2).sum(-1, keepdim=True)
+        y = torch.log((variance / (2 * self.epsilon)).sqrt().clamp_min(1e-3))
+        return y if alpha is None else torch.cat([y, alpha], -1)
+
+    def eta(self, x: Tensor) -> Tensor:
+        """``b`` temperatures (standardised reward units)."""
+        return torch.exp(x[:, 0])
+
+    def log_weights(self, x: Tensor) -> Tensor:
+        """``b x n`` log weights ``log p`` at ``x``."""
+        r, free = self.r, self.free
+        logits = (r if free.shape[1] == 0 else torch.addmm(r, x[:, 1:], free.mT, alpha=-1)) / self.eta(x).unsqueeze(-1)
+        return torch.log_softmax(logits if self.log_q is None else logits + self.log_q, -1)
+
+    def alpha(self, x: Tensor, row: int) -> Tensor:
+        """The value weights of row ``row`` on the given features, in reward units.
+
+        ``V = scale (alpha'^T (phi_free - centre) / spread) + shift``: the free features get
+        ``scale alpha' / spread``; the first constant feature (if it is non-zero) the rest.
+        """
+        k = len(self.constant)
+        scale, shift = self.scale[row], self.shift[row]
+        free_alpha = scale * x[row, 1:] / self.spread
+        alpha = x.new_zeros(k)
+        alpha[self.kept] = free_alpha
+        first = self.constant.index(True) if True in self.constant else None
+        if first is not None and (value := float(self.first_row[first])) != 0:
+            alpha[first] = (shift - free_alpha @ self.centre) / value
+        return alpha
 
 
 def _solve(
     rewards: Tensor, features: Tensor, log_q: Tensor | None, epsilon: float
-) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, OptimizeResult]:
-    """Solve the independent duals of a ``b x n`` batch of rewards by Newton, standardised.
-
-    The temperature is stepped in ``y = log(eta - floor)`` (a multiplicative step, which
-    keeps it above the floor and does not overshoot a curvature that grows as it falls),
-    and constant features are left out: their weight is a flat direction of the dual (0
-    here; the caller restores the shift).
-
-    Returns:
-        ``log p`` and ``p`` (``b x n``), ``eta`` (``b``), ``alpha`` (``b x k``), the shift and
-        scale of the rewards (``b x 1``) and the optimiser's result.
-    """
+) -> tuple[_StandardDual, Tensor, OptimizeResult]:
+    """Solve the independent duals of a ``b x n`` batch by Newton: the problem, ``x`` and the result."""
     with torch.no_grad():
-        rewards = rewards.detach()
-        shift = rewards.mean(-1, keepdim=True)
-        scale = rewards.std(-1, keepdim=True).clamp_min(1e-12)
-        r = (rewards - shift) / scale
-        (b, n), k = r.shape, features.shape[1]
-        constant = (features == features[:1]).all(0)
-        some_constant = bool(constant.any())
-        free = features[:, ~constant] if some_constant else features
-        # The free features centred and scaled as the rewards are: V changes by a constant
-        # (which leaves the weights alone) and alpha is O(1), within the step limit.
-        if free.shape[1]:
-            centre, spread = free.mean(0), free.std(0)
-            free = (free - centre) / spread
-        q_log: Tensor | float = -math.log(n) if log_q is None else log_q
-        phi_hat = free.mean(0) if log_q is None else torch.exp(log_q) @ free
-
-        def derivatives(x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-            e = torch.exp(x[:, :1])
-            return _derivatives(e + _ETA_FLOOR, x[:, 1:], r, free, q_log, phi_hat, epsilon, e)
-
-        x0 = _small_epsilon_start(r, free, log_q, epsilon)
-        tolerance = max(1e-9, 100 * torch.finfo(r.dtype).eps)
-        result = newton(derivatives, x0, tolerance_grad=tolerance, max_step=_MAX_STEP)
-        x = result.params["x"]
-        eta = torch.exp(x[:, 0]) + _ETA_FLOOR
-        logits = (r if free.shape[1] == 0 else torch.addmm(r, x[:, 1:], free.T, alpha=-1)) / eta.unsqueeze(-1)
-        if log_q is not None:
-            logits = logits + log_q
-        log_p = torch.log_softmax(logits, -1)
-        # alpha on the given features: V = alpha'^T (phi - centre) / spread; the constant
-        # part -alpha'^T centre / spread is a flat direction, left out (0).
-        alpha = torch.zeros(b, k, dtype=r.dtype, device=r.device)
-        if free.shape[1]:
-            alpha[:, ~constant] = x[:, 1:] / spread
-    result = OptimizeResult(
-        value=result.value,
-        params={"eta": eta, "alpha": alpha},
-        iterations=result.iterations,
-        evaluations=result.evaluations,
-        converged=result.converged,
-        reason=result.reason,
-        values=result.values,
-    )
-    return log_p, torch.exp(log_p), eta, alpha, shift, scale, result
+        problem = _StandardDual(rewards.detach(), features, log_q, epsilon)
+        tolerance = max(1e-9, 100 * torch.finfo(rewards.dtype).eps)
+        result = newton(problem.derivatives, problem.start(), tolerance_grad=tolerance, max_step=_MAX_STEP)
+    return problem, result.params["x"], result
 
 
 def reps_weights(
@@ -271,8 +301,9 @@ def reps_weights(
 
     The dual is convex in ``1 + k`` variables with a closed-form Hessian
     (:func:`dual_derivatives`), so it is solved by :func:`rewardgp.optim.newton` in a few
-    steps. Rewards are standardised first (the weights are invariant to that, with eta and
-    alpha scaled back), which keeps the dual well conditioned whatever the rating scale.
+    steps (``benchmarks/reps_speed.py``). Rewards are standardised first (the weights are
+    invariant to that, with eta and alpha scaled back), which keeps the dual well
+    conditioned whatever the rating scale.
 
     Args:
         rewards: ``n`` rewards R_i.
@@ -284,15 +315,23 @@ def reps_weights(
     """
     rewards = as_tensor("rewards", rewards, ndim=1)
     rewards, features, log_q = _check_batch(rewards, features, epsilon, log_importance)
-    log_p, p, eta, alpha, shift, scale, result = _solve(rewards.unsqueeze(0), features, log_q, epsilon)
-    log_p, p, shift, scale = log_p[0], p[0], shift[0, 0], scale[0, 0]
-    log_ratio = log_p + math.log(len(p)) if log_q is None else log_p - log_q
-    kl = float(p @ log_ratio)
-    # Back to reward units: R = shift + scale r, so eta and the non-constant alphas scale.
-    alpha_r = alpha[0] * scale
-    if bool((features[:, 0] == 1).all()):
-        alpha_r[0] = alpha_r[0] + shift  # the constant feature absorbs the shift
-    return REPSWeights(weights=p, eta=float(eta[0] * scale), alpha=alpha_r, kl=kl, dual=result)
+    problem, x, result = _solve(rewards.unsqueeze(0), features, log_q, epsilon)
+    with torch.no_grad():
+        log_p = problem.log_weights(x)[0]
+        p = torch.exp(log_p)
+        kl = float(p @ (log_p + math.log(len(p)) if log_q is None else log_p - log_q))
+        eta = problem.eta(x)
+        alpha = problem.alpha(x, 0)
+    dual_result = OptimizeResult(
+        value=result.value,
+        params={"eta": eta, "alpha": x[:, 1:]},
+        iterations=result.iterations,
+        evaluations=result.evaluations,
+        converged=result.converged,
+        reason=result.reason,
+        values=result.values,
+    )
+    return REPSWeights(weights=p, eta=float(eta[0] * problem.scale[0, 0]), alpha=alpha, kl=kl, dual=dual_result)
 
 
 def reps_weights_batch(
@@ -315,7 +354,9 @@ def reps_weights_batch(
     """
     rewards = as_tensor("rewards", rewards, ndim=2)
     rewards, features, log_q = _check_batch(rewards, features, epsilon, log_importance)
-    return _solve(rewards, features, log_q, epsilon)[1]
+    problem, x, _ = _solve(rewards, features, log_q, epsilon)
+    with torch.no_grad():
+        return torch.exp(problem.log_weights(x))
 
 
 class EpisodicREPS:
