@@ -71,6 +71,39 @@ class MaxEntResult:
         return linear_reward(self.weights, features)
 
 
+#: The default ``l2`` of :func:`maxent_irl`: a standard normal prior on the weights (features of
+#: order one). Without it the likelihood of a few demonstrations leaves directions free that
+#: L-BFGS follows to its iteration budget; the measurements that set it are in the README
+#: ("Inverse RL: run times") and ``benchmarks/results/irl_evd_*.txt``.
+DEFAULT_L2 = 1.0
+
+#: The default stop on the objective's change, in nats per demonstrated step (see
+#: :func:`stopping_tolerances`).
+DEFAULT_TOLERANCE_CHANGE = 1e-8
+
+
+def stopping_tolerances(demonstrations: Demonstration, tolerance_change: float) -> tuple[float, float]:
+    """The L-BFGS change tolerance and the soft value iteration tolerance it needs.
+
+    The log-likelihood sums ``log pi(a | s) = Q(s, a) - V(s)`` over the ``n`` demonstrated steps,
+    so a sup-norm error ``eps`` in ``V`` (and ``gamma eps`` in ``Q``) moves it by at most
+    ``2 eps n``. Stopping when a step changes the objective by less than ``tolerance_change``
+    nats per step (``tolerance_change * n`` in all) is only meaningful when the objective is
+    that accurate, so ``eps = tolerance_change / 20`` keeps its error under a tenth of it.
+
+    Args:
+        demonstrations: The demonstrations (``n`` = their number of steps).
+        tolerance_change: Nats per demonstrated step.
+
+    Returns:
+        ``(absolute change tolerance for L-BFGS, soft value iteration tolerance)``.
+    """
+    if not tolerance_change > 0:
+        raise ValueError(f"tolerance_change must be > 0; got {tolerance_change}")
+    steps = demonstrations.num_trajectories * demonstrations.horizon
+    return tolerance_change * steps, tolerance_change / 20.0
+
+
 class SoftLikelihood:
     """The log-likelihood ``sum mu_sa log pi_r(a | s)`` of demonstrations as a function of a
     state reward, warm-starting each soft value iteration from the previous solution.
@@ -80,8 +113,8 @@ class SoftLikelihood:
     Args:
         mdp: The MDP (``discount < 1``).
         demonstrations: The demonstrations.
-        tolerance: Soft value iteration's tolerance (tight: L-BFGS's line search compares
-            values that differ by little).
+        tolerance: Soft value iteration's tolerance (:func:`stopping_tolerances` ties it to the
+            optimiser's stop; it may be changed between calls).
     """
 
     def __init__(self, mdp: TabularMDP, demonstrations: Demonstration, *, tolerance: float = 1e-10) -> None:
@@ -105,11 +138,12 @@ def maxent_irl(
     features: Tensor,
     demonstrations: Demonstration,
     *,
-    l2: float = 0.0,
+    l2: float = DEFAULT_L2,
     init: Tensor | None = None,
     max_iter: int = 500,
     tolerance_grad: float = 1e-7,
-    tolerance: float = 1e-10,
+    tolerance_change: float = DEFAULT_TOLERANCE_CHANGE,
+    tolerance: float | None = None,
     progress: bool | None = None,
     callback: Callable[[int, float], None] | None = None,
 ) -> MaxEntResult:
@@ -119,11 +153,16 @@ def maxent_irl(
         mdp: The MDP the demonstrations come from (``discount < 1``).
         features: ``S x d`` state features (any: one-hot states, distances, indicators).
         demonstrations: The demonstrated state-action trajectories.
-        l2: Weight of an optional ``l2/2 ||w||^2`` penalty (0, as the toolkit, by default).
+        l2: Weight of the ``l2/2 ||w||^2`` penalty, a Gaussian prior ``N(0, I / l2)`` on the
+            weights (:data:`DEFAULT_L2`; the toolkit uses 0, which leaves the weights free to
+            grow along directions the demonstrations do not pin down).
         init: ``d`` starting weights; zeros by default (deterministic).
         max_iter: L-BFGS iterations.
         tolerance_grad: L-BFGS gradient tolerance.
-        tolerance: Soft value iteration's tolerance.
+        tolerance_change: Stop when a step changes the objective by less than this many nats
+            per demonstrated step (:func:`stopping_tolerances`).
+        tolerance: Soft value iteration's tolerance; ``None``: the one ``tolerance_change``
+            needs (:func:`stopping_tolerances`).
         progress: Show progress, one step per objective evaluation (``None``: unless
             ``REWARDGP_PROGRESS=0``).
         callback: Called as ``callback(evaluation, value)`` at every objective evaluation (line
@@ -138,7 +177,10 @@ def maxent_irl(
     if l2 < 0:
         raise ValueError(f"l2 must be >= 0; got {l2}")
     demonstrations.check(mdp)
-    likelihood = SoftLikelihood(mdp, demonstrations, tolerance=tolerance)
+    change, needed = stopping_tolerances(demonstrations, tolerance_change)
+    if tolerance is not None and not tolerance > 0:
+        raise ValueError(f"tolerance must be > 0 or None; got {tolerance}")
+    likelihood = SoftLikelihood(mdp, demonstrations, tolerance=needed if tolerance is None else tolerance)
     w0 = torch.zeros(features.shape[1], dtype=mdp.dtype, device=mdp.device) if init is None else init
     w0 = as_tensor("init", w0, ndim=1)
     if w0.shape[0] != features.shape[1]:
@@ -154,6 +196,7 @@ def maxent_irl(
             {"weights": w0},
             max_iter=max_iter,
             tolerance_grad=tolerance_grad,
+            tolerance_change=change,
         )
     weights = result.params["weights"]
     return MaxEntResult(
