@@ -126,8 +126,9 @@ import torch
 torch.set_num_threads(1)
 from benchmarks._common import median_time
 from rewardgp.irl.mdp import TabularMDP, random_mdp, renormalize_rows
-from rewardgp.irl.soft_vi import (_SoftBackup, soft_value_iteration, soft_value_iteration_finite, state_visitation,
+from rewardgp.irl.soft_vi import (soft_value_iteration, soft_value_iteration_finite, state_visitation,
                                   state_visitation_finite)
+from rewardgp.irl.soft_vi.backup import _SoftBackup
 
 states, horizon, path = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
 if path != "-":

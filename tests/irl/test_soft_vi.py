@@ -421,7 +421,7 @@ def test_one_reward_sweeps_match_dense_unrolled_recursions_values_and_gradients(
 
 
 def test_one_shift_and_a_shift_per_state_give_the_same_solutions(generator, monkeypatch):
-    import rewardgp.irl.soft_vi as soft_vi
+    from rewardgp.irl.soft_vi import backup
 
     mdp = random_mdp(30, 3, branch_factor=4, discount=0.9, generator=generator)
     finite = random_mdp(30, 3, branch_factor=4, discount=1.0, generator=generator)
@@ -433,7 +433,7 @@ def test_one_shift_and_a_shift_per_state_give_the_same_solutions(generator, monk
         return a.values, a.log_policy, b.values, b.log_policy, state_visitation_finite(finite, b, horizon=15)
 
     one_shift = solve()
-    monkeypatch.setattr(soft_vi, "_SHIFT_RANGE", 0.0)  # every state shifted by its own maximum
+    monkeypatch.setattr(backup, "_SHIFT_RANGE", 0.0)  # every state shifted by its own maximum
     per_state = solve()
     for a, b in zip(one_shift, per_state, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-11)
@@ -441,9 +441,9 @@ def test_one_shift_and_a_shift_per_state_give_the_same_solutions(generator, monk
     mdp32 = finite.to(dtype=torch.float32)
     for factor in (1.0, 20.0):
         r32 = factor * reward.float()
-        monkeypatch.setattr(soft_vi, "_SHIFT_RANGE", 0.5)
+        monkeypatch.setattr(backup, "_SHIFT_RANGE", 0.5)
         fast = soft_value_iteration_finite(mdp32, r32, horizon=15)
-        monkeypatch.setattr(soft_vi, "_SHIFT_RANGE", 0.0)
+        monkeypatch.setattr(backup, "_SHIFT_RANGE", 0.0)
         slow = soft_value_iteration_finite(mdp32, r32, horizon=15)
         torch.testing.assert_close(fast.values, slow.values, rtol=1e-5, atol=1e-5 * factor)
         torch.testing.assert_close(fast.policy, slow.policy, rtol=1e-4, atol=1e-5)
