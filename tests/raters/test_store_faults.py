@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from rewardgp.raters.exchange import export_ratings, import_ratings
+from rewardgp.raters.schema import SCHEMA_VERSION
 from rewardgp.raters.store import NotAStoreError, RatingStore, StoreCorruptError
 from rewardgp.tasks.base import Rollouts
 
@@ -312,7 +313,8 @@ def test_a_schema_1_store_with_its_wal_opens_migrated(tmp_path):
     conn.close()
     path = tmp_path / "killed" / "old.sqlite"
     with RatingStore(path) as store:
-        assert store.get_meta("schema_version") == 2 and store.get_meta("scale") == [0, 10]
+        assert store.get_meta("schema_version") == SCHEMA_VERSION and store.get_meta("scale") == [0, 10]
+        assert store.migrated_from == 1 and store.migration_backup.exists()
         first, skipped = store.ratings()
         assert (first.rollout_id, first.value, first.rater, first.time, first.kind) == (0, 6.5, "old", 101.0, "query")
         assert math.isnan(skipped.value) and store.query(3).status == "open"
