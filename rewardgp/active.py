@@ -33,14 +33,23 @@ from rewardgp.acquisition import (
     Nominee,
     OutcomeLibrary,
     RandomScores,
+    evaluate_on,
     incumbent,
     make_acquisition,
     select_query,
 )
+from rewardgp.acquisition.pairs import (
+    PairNominee,
+    bounded_rating_information,
+    comparison_information,
+    rating_information,
+    select_pair,
+)
 from rewardgp.models import RewardGP
+from rewardgp.models.feedback_gp import BoundedRatings, Comparisons, FeedbackGP, Ratings
 from rewardgp.policy import EpisodicREPS, LinearGaussianPolicy, mixture_log_importance, reps_weights_batch
 from rewardgp.raters import asker
-from rewardgp.raters.feedback import Rating
+from rewardgp.raters.feedback import ABOUT_EQUAL, COMPARISON_ANSWERS, SECOND_BETTER, Comparison, Rating
 from rewardgp.raters.store import RatingStore
 from rewardgp.tasks.base import EpisodicTask, Rollouts
 
@@ -49,6 +58,17 @@ from rewardgp.tasks.base import EpisodicTask, Rollouts
 #: ``oracle`` updates on the true reward. Modes are not acquisition functions.
 MODES = ("active", "random", "all", "oracle")
 CANDIDATE_CHOICES = ("all", "current")
+#: What the learner asks: ratings only (the papers'), comparisons only, or either, chosen per
+#: question by expected information per unit of effort (:mod:`rewardgp.acquisition.pairs`).
+FEEDBACKS = ("ratings", "comparisons", "mixed")
+#: How ratings are read: ``gaussian`` (exact values, the papers'), ``bounded`` (clipped and
+#: rounded on the rater's scale, :class:`~rewardgp.models.feedback_gp.BoundedRatings`), ``auto``
+#: (bounded where the rater's scale is known).
+LIKELIHOODS = ("auto", "gaussian", "bounded")
+#: The acquisition's best candidates that the pair selection pairs with each other and the incumbent.
+PAIR_POOL = 5
+#: Keys a checkpoint written before feedback kinds lacks, with the values that reproduce it.
+_PRE_FEEDBACK = {"feedback": "ratings", "rating_cost": 1.0, "comparison_cost": 1.0}
 
 
 @dataclass(frozen=True)
@@ -81,6 +101,16 @@ class ActiveConfig:
             conditioned on the new ratings, a rank update (the ``all`` baseline rates
             thousands of rollouts).
         eval_rollouts: Fresh rollouts per evaluation of the true return.
+        feedback: What the rater is asked: ``ratings`` (one rollout's rating), ``comparisons``
+            (which of two rollouts is better) or ``mixed`` (per question, the kind of higher
+            expected information per unit of effort). The initial questions of ``comparisons``
+            compare random rollouts of the first iteration.
+        likelihood: How ratings are read: ``gaussian`` (as exact values, the papers' model
+            :class:`~rewardgp.models.RewardGP`), ``bounded`` (clipped at and rounded to the rater's
+            scale) or ``auto`` (bounded where the rater's scale is known: ``rater_scale``, a person).
+            Anything but ratings read as Gaussian learns a :class:`~rewardgp.models.feedback_gp.FeedbackGP`.
+        rating_cost: A person's effort for one rating (any unit, > 0).
+        comparison_cost: A person's effort for one comparison (same unit).
     """
 
     mode: str = "active"
@@ -101,6 +131,10 @@ class ActiveConfig:
     ard: bool = False
     refit_limit: int = 500
     eval_rollouts: int = 100
+    feedback: str = "ratings"
+    likelihood: str = "auto"
+    rating_cost: float = 1.0
+    comparison_cost: float = 1.0
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -123,12 +157,63 @@ class ActiveConfig:
             raise ValueError(f"initial_ratings must be >= 2 (a GP needs two ratings); got {self.initial_ratings}")
         if self.max_queries_per_iteration < 0:
             raise ValueError(f"max_queries_per_iteration must be >= 0; got {self.max_queries_per_iteration}")
+        if self.feedback not in FEEDBACKS:
+            raise ValueError(f"feedback must be one of {FEEDBACKS}; got {self.feedback!r}")
+        if self.likelihood not in LIKELIHOODS:
+            raise ValueError(f"likelihood must be one of {LIKELIHOODS}; got {self.likelihood!r}")
+        for name in ("rating_cost", "comparison_cost"):
+            value = getattr(self, name)
+            if (
+                isinstance(value, bool)
+                or not isinstance(value, int | float)
+                or not (math.isfinite(value) and value > 0)
+            ):
+                raise ValueError(f"{name} must be a finite number > 0; got {value!r}")
+        if self.feedback != "ratings" and self.mode in ("random", "all"):
+            raise ValueError(
+                f"feedback={self.feedback!r} needs mode=active (mode={self.mode!r} rates rollouts); "
+                "pass feedback=ratings or mode=active"
+            )
+        if self.uses_feedback_model() and self.acquisition == "epd" and self.mode == "active":
+            raise ValueError(
+                f"acquisition=epd conditions a RewardGP on fantasy ratings; feedback={self.feedback!r}, "
+                f"likelihood={self.likelihood!r} learns a FeedbackGP: pick another acquisition (ucb, ei, pi, hedge)"
+            )
+
+    def uses_feedback_model(self, *, scale_known: bool = False) -> bool:
+        """Whether the reward model is a :class:`~rewardgp.models.feedback_gp.FeedbackGP` (anything
+        but ratings read as Gaussian), given whether the rater's scale is known."""
+        return self.feedback != "ratings" or resolve_likelihood(self.likelihood, scale_known=scale_known) == "bounded"
+
+
+def resolve_likelihood(likelihood: str, *, scale_known: bool) -> str:
+    """``gaussian`` or ``bounded``: ``auto`` is bounded exactly where the rater's scale is known."""
+    if likelihood == "auto":
+        return "bounded" if scale_known else "gaussian"
+    return likelihood
+
+
+def rater_scale(rater: object) -> tuple[float, float, float | None] | None:
+    """``(low, high, step)`` of the scale a rater rates on, or ``None`` where it is not known.
+
+    A person's :class:`~rewardgp.raters.human.RatingScale` (``scale``), a programmed expert's
+    ``scale`` pair with its ``rounding`` (whole marks: step 1), or ``None``.
+    """
+    scale = getattr(rater, "scale", None)
+    if scale is None:
+        return None
+    if all(hasattr(scale, name) for name in ("low", "high", "step")):
+        return float(scale.low), float(scale.high), None if scale.step is None else float(scale.step)
+    low, high = (float(v) for v in scale)
+    return low, high, 1.0 if getattr(rater, "rounding", False) else None
 
 
 #: Why an iteration's reward update stopped asking (:attr:`IterationStats.stop_reason`).
 STOP_REASONS = {
     "query budget": "max_queries_per_iteration questions were asked (or it is 0)",
-    "certain": "o+, the acquisition's argmax, is known well enough: sigma(o+)/sigma_n <= lambda",
+    "certain": "o+, the acquisition's argmax, is known well enough: sigma(o+)/sigma_n <= lambda "
+    "(comparisons: every new pair of the pool has sd(f(a) - f(b))/s <= lambda)",
+    "compared": "comparisons: every pair of the acquisition's best candidates and the incumbent was compared",
     "rated": "o+ is rated already (with top_k > 1: none of the k best is unrated and uncertain)",
     "no candidates": "every candidate outcome was skipped by the rater",
     "too few ratings for a GP": "the initial ratings were skipped, so no reward model exists yet",
@@ -145,7 +230,7 @@ class IterationStats:
         iteration: The iteration's number, from 0 (the policy update it ends with is the
             ``iteration + 1``-th).
         queries: Questions asked in the whole run so far, this iteration's included (skipped
-            ones count).
+            ones count), ratings and comparisons.
         new_ratings: Ratings given in this iteration (skipped questions do not count).
         predicted_return: Mean reward of this iteration's rollouts as the policy update saw
             it: the reward model's posterior mean (the true reward in mode ``oracle``).
@@ -164,7 +249,13 @@ class IterationStats:
         stop_reason: Why the reward update stopped asking, a key of :data:`STOP_REASONS`.
         hyperparameters: The reward model's hyperparameters after the update
             (``signal_std``, ``noise_std``, ``lengthscale_mean``; only ``noise_std`` for a
-            kernel without one lengthscale per outcome); empty without a model.
+            kernel without one lengthscale per outcome; a FeedbackGP's comparison noise
+            ``comparison_std`` and tie band too); empty without a model.
+        new_comparisons: Comparisons answered in this iteration (skipped ones do not count).
+        rating_queries: Rating questions asked in the whole run so far.
+        comparison_queries: Comparison questions asked in the whole run so far.
+        effort: A person's effort spent so far: ``rating_cost`` per rating question plus
+            ``comparison_cost`` per comparison question.
     """
 
     iteration: int
@@ -179,6 +270,10 @@ class IterationStats:
     entropy_scaled: bool
     stop_reason: str
     hyperparameters: dict[str, float] = field(default_factory=dict)
+    new_comparisons: int = 0
+    rating_queries: int = 0
+    comparison_queries: int = 0
+    effort: float = 0.0
 
 
 class ActiveRewardLearner:
@@ -226,6 +321,20 @@ class ActiveRewardLearner:
     ) -> None:
         if reward_model is not None:
             _check_reward_model(reward_model, task)
+        scale = rater_scale(rater) if config.mode != "oracle" else None
+        #: How ratings are read, ``gaussian`` or ``bounded`` (``config.likelihood`` resolved).
+        self.likelihood = resolve_likelihood(config.likelihood, scale_known=scale is not None)
+        if self.likelihood == "bounded" and scale is None:
+            raise ValueError(
+                "likelihood=bounded needs the rater's scale (rater_scale=[low,high], or a rater with a scale "
+                f"attribute); {asker.rater_name(rater)} has none: pass likelihood=gaussian"
+            )
+        #: The bounded likelihood's ``(low, high, step)``, else ``None``.
+        self.scale = scale if self.likelihood == "bounded" else None
+        #: Whether the reward model is a FeedbackGP (anything but ratings read as Gaussian).
+        self.feedback_model = config.mode != "oracle" and (config.feedback != "ratings" or self.scale is not None)
+        if self.feedback_model:
+            _check_feedback_setup(config, rater, reward_model=reward_model, model_factory=model_factory)
         self.acquisition_factory = acquisition_factory
         self.model_factory = model_factory
         self.task = task
@@ -254,7 +363,11 @@ class ActiveRewardLearner:
                 config.acquisition, beta=config.ucb_beta, eta=config.hedge_eta, generator=self.generator
             )
         self.ratings: list[Rating] = []
+        self.comparisons: list[Comparison] = []
+        #: ``"rating"`` or ``"comparison"`` per question, in the order asked.
+        self.question_kinds: list[str] = []
         self.skipped: set[int] = set()
+        self._model_points = torch.zeros(0, dtype=torch.long)  # a FeedbackGP's points (library indices)
         self.batches: list[tuple[LinearGaussianPolicy, Tensor]] = []  # (policy that drew, library indices)
         self.iteration = 0
         self._eval_contexts_drawn: Tensor | None = None
@@ -272,8 +385,30 @@ class ActiveRewardLearner:
     # ------------------------------------------------------------------ queries
     @property
     def num_queries(self) -> int:
-        """Questions asked so far (skipped ones included)."""
-        return len(self.ratings)
+        """Questions asked so far, ratings and comparisons (skipped ones included)."""
+        return len(self.ratings) + len(self.comparisons)
+
+    @property
+    def effort(self) -> float:
+        """A person's effort spent so far (``rating_cost`` per rating, ``comparison_cost`` per comparison)."""
+        return self.config.rating_cost * len(self.ratings) + self.config.comparison_cost * len(self.comparisons)
+
+    def questions(self) -> list[Rating | Comparison]:
+        """Every answer, ratings and comparisons, in the order the questions were asked."""
+        kinds = {"rating": iter(self.ratings), "comparison": iter(self.comparisons)}
+        return [next(kinds[kind]) for kind in self.question_kinds]
+
+    def _compared(self) -> set[tuple[int, int]]:
+        """Library index pairs ``(i, j)``, ``i < j``, compared so far (skipped ones included)."""
+        index = self._index_of_rollouts()
+        pairs = set()
+        for c in self.comparisons:
+            i, j = index[c.first_id], index[c.second_id]
+            pairs.add((min(i, j), max(i, j)))
+        return pairs
+
+    def _index_of_rollouts(self) -> dict[int, int]:
+        return {int(r): i for i, r in enumerate(self.library.rollout_ids.tolist())}
 
     def _ask(self, indices: Tensor, *, kind: str, nominee: Nominee | None = None) -> int:
         """Ask the rater about library entries; every answer is recorded before use.
@@ -315,6 +450,7 @@ class ActiveRewardLearner:
         given = 0
         for j, index in enumerate(indices.tolist()):
             self.ratings.append(ratings[j])
+            self.question_kinds.append("rating")
             value = float(values[j])
             if math.isnan(value):
                 self.skipped.add(index)
@@ -322,6 +458,83 @@ class ActiveRewardLearner:
                 self.library.rate(index, value)
                 given += 1
         return given
+
+    def _ask_pairs(self, first: Tensor, second: Tensor, *, kind: str, nominee: PairNominee | None = None) -> int:
+        """Ask the rater to compare library entries ``first[k]`` and ``second[k]``; every answer is
+        recorded before use (with a store, committed there first). Returns the answers given."""
+        first_ids = self.library.rollout_ids[first]
+        second_ids = self.library.rollout_ids[second]
+        left, right = self.rollouts[first_ids], self.rollouts[second_ids]
+        acquisition_value = nominee.acquisition_value if nominee is not None else math.nan
+        ratio = nominee.ratio if nominee is not None else math.nan
+        if self.store is None:
+            answers = torch.as_tensor(self.rater.compare(left, right), dtype=torch.float64).reshape(-1)
+            if answers.shape[0] != first.numel():
+                raise ValueError(f"the rater returned {answers.shape[0]} answers for {first.numel()} comparisons")
+            bad = ~(torch.isnan(answers) | torch.isin(answers, torch.tensor(COMPARISON_ANSWERS, dtype=torch.float64)))
+            if bool(bad.any()):
+                k = int(bad.nonzero()[0, 0])
+                raise ValueError(
+                    f"a comparison's answer must be 1 (first better), -1 (second better), 0 (about equal) "
+                    f"or nan (skipped); the rater returned {float(answers[k])} at index {k}"
+                )
+            comparisons = [
+                self._unstored_comparison(
+                    int(a),
+                    int(b),
+                    iteration=self.iteration,
+                    kind=kind,
+                    answer=float(answers[k]),
+                    acquisition_value=acquisition_value,
+                    ratio=ratio,
+                )
+                for k, (a, b) in enumerate(zip(first.tolist(), second.tolist(), strict=True))
+            ]
+        else:
+            comparisons = asker.ask_comparisons(
+                self.store,
+                self.rater,
+                left,
+                right,
+                first_ids=first_ids,
+                second_ids=second_ids,
+                iteration=self.iteration,
+                kind=kind,
+                acquisition_value=acquisition_value,
+                ratio=ratio,
+            )
+        for comparison in comparisons:
+            self.comparisons.append(comparison)
+            self.question_kinds.append("comparison")
+        return sum(not c.skipped for c in comparisons)
+
+    def _unstored_comparison(
+        self,
+        first: int,
+        second: int,
+        *,
+        iteration: int,
+        kind: str,
+        answer: float,
+        acquisition_value: float,
+        ratio: float,
+    ) -> Comparison:
+        """The comparison of library entries ``first`` and ``second`` where no store records it
+        (no question id, no time: the same seed gives the same checkpoints)."""
+        return Comparison(
+            query_id=None,
+            first_id=int(self.library.rollout_ids[first]),
+            second_id=int(self.library.rollout_ids[second]),
+            iteration=iteration,
+            kind=kind,
+            answer=answer,
+            rater=asker.rater_name(self.rater),
+            time=math.nan,
+            first_outcome=tuple(self.library.outcomes[first].tolist()),
+            second_outcome=tuple(self.library.outcomes[second].tolist()),
+            acquisition_value=acquisition_value,
+            ratio=ratio,
+        )
 
     def _unstored_rating(
         self, index: int, *, iteration: int, kind: str, value: float, acquisition_value: float, ratio: float
@@ -349,7 +562,64 @@ class ActiveRewardLearner:
         prior_outcomes = self.reward_model.outcomes.to(outcomes)
         return torch.cat([prior_outcomes, outcomes]), torch.cat([self.reward_model.ratings.to(ratings), ratings])
 
+    def _feedback_data(self) -> tuple[Tensor, dict[str, Any]] | None:
+        """A FeedbackGP's data: the library indices of its points (every rated or compared outcome,
+        in library order) and its feedback (``ratings`` or ``bounded``, ``comparisons``); ``None``
+        while fewer than two outcomes were answered about."""
+        library = self.library
+        used = library.rated.clone()
+        pairs, ties = [], []
+        index = self._index_of_rollouts()
+        for c in self.comparisons:
+            if c.skipped:
+                continue
+            i, j = index[c.first_id], index[c.second_id]
+            pairs.append((j, i) if c.answer == SECOND_BETTER else (i, j))
+            ties.append(c.answer == ABOUT_EQUAL)
+            used[i] = used[j] = True
+        points = used.nonzero().squeeze(-1)
+        if points.numel() < 2:
+            return None
+        position = torch.full((len(library),), -1, dtype=torch.long, device=library.device)
+        position[points] = torch.arange(points.numel(), device=library.device)
+        rated = library.rated[points]
+        feedback: dict[str, Any] = {}
+        if bool(rated.any()):
+            at, values = rated.nonzero().squeeze(-1), library.ratings[points][rated]
+            if self.scale is None:
+                feedback["ratings"] = Ratings(at, values)
+            else:
+                low, high, step = self.scale
+                feedback["bounded"] = BoundedRatings(at, values, low=low, high=high, step=step)
+        if pairs:
+            feedback["comparisons"] = Comparisons(
+                position[torch.tensor(pairs, dtype=torch.long, device=library.device)],
+                ties=torch.tensor(ties, dtype=torch.bool, device=library.device),
+            )
+        return points, feedback
+
+    def _new_feedback_model(self, points: Tensor, feedback: dict[str, Any]) -> FeedbackGP:
+        """An unfitted FeedbackGP on ``library.outcomes[points]``: the construction a resume repeats."""
+        return FeedbackGP(self.library.outcomes[points], ard=self.config.ard, **feedback)
+
+    def _refit_feedback_model(self) -> None:
+        data = self._feedback_data()
+        if data is None:
+            return
+        points, feedback = data
+        outcomes = self.library.outcomes[points]
+        if self.model is None:
+            self.model = self._new_feedback_model(points, feedback).fit()
+        elif self.model.num_observations >= self.config.refit_limit:  # keep the hyperparameters
+            self.model = self.model.with_feedback(outcomes, **feedback)
+        else:
+            self.model = self.model.refit(outcomes, **feedback)
+        self._model_points = points
+
     def _refit(self) -> None:
+        if self.feedback_model:
+            self._refit_feedback_model()
+            return
         outcomes, ratings = self._training_data()
         if outcomes.shape[0] < 2:
             return
@@ -391,9 +661,10 @@ class ActiveRewardLearner:
         model = self.model
         if self.config.mode == "random":
             return RandomScores(model, generator=self.generator)
+        trained = self.library.outcomes[self._model_points] if self.feedback_model else self._training_data()[0]
         return self.acquisition(
             model,
-            incumbent(model, self._training_data()[0]),
+            incumbent(model, trained),
             candidates=self.library.outcomes[candidates],
             batch=self.library.outcomes[self._batch_indices()],
             weights_fn=weights_fn,
@@ -417,9 +688,15 @@ class ActiveRewardLearner:
             self._refit()
             return todo.numel(), new, "all rated"
         if self.model is None:
-            pick = current[torch.randperm(current.numel(), generator=self.generator)[: cfg.initial_ratings]]
-            new += self._ask(pick, kind="initial")
-            asked += pick.numel()
+            if cfg.feedback == "comparisons":  # random disjoint pairs of this iteration's rollouts
+                pick = current[torch.randperm(current.numel(), generator=self.generator)[: 2 * cfg.initial_ratings]]
+                first, second = pick[0 : 2 * (pick.numel() // 2) : 2], pick[1::2]
+                new += self._ask_pairs(first, second, kind="initial")
+                asked += first.numel()
+            else:
+                pick = current[torch.randperm(current.numel(), generator=self.generator)[: cfg.initial_ratings]]
+                new += self._ask(pick, kind="initial")
+                asked += pick.numel()
             self._refit()
             if self.model is None:
                 return asked, new, "too few ratings for a GP"
@@ -427,6 +704,22 @@ class ActiveRewardLearner:
         for _ in range(cfg.max_queries_per_iteration):
             candidates = self._candidates()
             acquisition = self._acquisition(candidates, weights_fn)
+            if cfg.feedback != "ratings":
+                choice, reason_now = self._choose(acquisition, candidates)
+                if choice is None:
+                    reason = reason_now
+                    break
+                if isinstance(choice, PairNominee):
+                    new += self._ask_pairs(
+                        torch.tensor([choice.first]), torch.tensor([choice.second]), kind="query", nominee=choice
+                    )
+                else:
+                    new += self._ask(torch.tensor([choice.index]), kind="query", nominee=choice)
+                asked += 1
+                self._refit()
+                if self.acquisition is not None:
+                    self.acquisition.update(self.model)
+                continue
             selection = select_query(
                 self.model, self.library, acquisition, threshold=cfg.threshold, candidates=candidates, top_k=cfg.top_k
             )
@@ -439,6 +732,68 @@ class ActiveRewardLearner:
             if self.acquisition is not None:
                 self.acquisition.update(self.model)
         return asked, new, reason
+
+    def _choose(self, acquisition: AcquisitionFunction, candidates: Tensor) -> tuple[Nominee | PairNominee | None, str]:
+        """The next question of ``feedback=comparisons|mixed``, or ``None`` and why none.
+
+        The rating nominee is :func:`~rewardgp.acquisition.select_query`'s; the pair is
+        :func:`~rewardgp.acquisition.pairs.select_pair`'s among the acquisition's
+        :data:`PAIR_POOL` best candidates and the incumbent (the model's best-predicted answered
+        outcome). With both, the one of higher mutual information with f per unit of effort.
+        """
+        cfg, model, library = self.config, self.model, self.library
+        rating = None
+        reasons = []
+        if cfg.feedback == "mixed":
+            selection = select_query(
+                model, library, acquisition, threshold=cfg.threshold, candidates=candidates, top_k=cfg.top_k
+            )
+            rating = selection.nominee
+            reasons.append(selection.reason)
+        index = candidates.nonzero().squeeze(-1)
+        if index.numel() == 0:
+            return rating, "no candidates" if rating is None else "query"
+        values = evaluate_on(acquisition, library.outcomes[index])
+        top = index[torch.argsort(values, descending=True, stable=True)[:PAIR_POOL]]
+        points = self._model_points
+        best = points[int(torch.argmax(model.predict(library.outcomes[points])[0]))]
+        selection = select_pair(
+            model,
+            library,
+            torch.cat([top, best.reshape(1)]),
+            noise_std=float(model.comparison_noise),
+            threshold=cfg.threshold,
+            asked=self._compared(),
+        )
+        pair = selection.nominee
+        reasons.append(selection.reason)
+        if pair is None and rating is None:
+            return None, "certain" if "certain" in reasons else reasons[0]
+        if pair is None or rating is None:
+            return (pair if rating is None else rating), "query"
+        return (pair if self._information(pair) > self._information(rating) else rating), "query"
+
+    def _information(self, nominee: Nominee | PairNominee) -> float:
+        """Mutual information (nats) of the question's answer and f, per unit of effort."""
+        like = {"dtype": self.library.dtype, "device": self.library.device}
+        if isinstance(nominee, PairNominee):
+            info = comparison_information(
+                torch.tensor([nominee.mean], **like),
+                torch.tensor([nominee.std**2], **like),
+                noise_std=float(self.model.comparison_noise),
+                tie_band=float(self.model.tie_band),
+            )
+            return float(info) / self.config.comparison_cost
+        variance = torch.tensor([nominee.std**2], **like)
+        if self.scale is None:
+            info = rating_information(variance, nominee.noise_std)
+        else:
+            low, high, step = self.scale
+            mean = self.model.predict(nominee.outcome.reshape(1, -1))[0]
+            info = bounded_rating_information(
+                mean, variance, noise_std=nominee.noise_std, low=low, high=high, step=step
+            )
+        return float(info) / self.config.rating_cost
 
     # ------------------------------------------------------------------ policy
     def _batch_indices(self) -> Tensor:
@@ -521,10 +876,12 @@ class ActiveRewardLearner:
         def weights_fn(rewards: Tensor) -> Tensor:
             return reps_weights_batch(rewards, weigh_features, epsilon=cfg.epsilon, log_importance=log_importance)
 
+        rated_before = self.library.num_rated
+        compared_before = sum(not c.skipped for c in self.comparisons)
         if cfg.mode == "oracle":
-            new, reason = 0, "oracle"
+            reason = "oracle"
         else:
-            _, new, reason = self._reward_update(weights_fn)
+            _, _, reason = self._reward_update(weights_fn)
         rewards = self.rewards_for(weigh)
         update = self.reps.update(self.policy, weigh_features, weigh_parameters, rewards, log_importance=log_importance)
         self.policy = update.policy
@@ -534,7 +891,7 @@ class ActiveRewardLearner:
         stats = IterationStats(
             iteration=self.iteration,
             queries=self.num_queries,
-            new_ratings=new,
+            new_ratings=self.library.num_rated - rated_before,
             predicted_return=float(rewards[-len(batch) :].mean()),
             true_return=None,
             eta=update.weights.eta,
@@ -544,6 +901,10 @@ class ActiveRewardLearner:
             entropy_scaled=update.entropy_scaled,
             stop_reason=reason,
             hyperparameters=hyper,
+            new_comparisons=sum(not c.skipped for c in self.comparisons) - compared_before,
+            rating_queries=len(self.ratings),
+            comparison_queries=len(self.comparisons),
+            effort=self.effort,
         )
         self.iteration += 1
         return stats
@@ -573,9 +934,12 @@ class ActiveRewardLearner:
             "policy": (self.policy.weights, self.policy.covariance),
             "library": self.library.state_dict(),
             "rollouts": None if self.rollouts is None else self.rollouts.state_dict(),
-            "model": None if self.model is None else self.model.state_dict(),
+            "model": None if self.model is None else self._model_state(),
             "acquisition": None if self.acquisition is None else self.acquisition.state_dict(),
             "ratings": [r.state_dict() for r in self.ratings],
+            "comparisons": [c.state_dict() for c in self.comparisons],
+            "question_kinds": list(self.question_kinds),
+            "likelihood": self.likelihood,
             "skipped": sorted(self.skipped),
             "batches": [((b.weights, b.covariance), i) for b, i in self.batches],
             "rater": self.rater.state_dict() if hasattr(self.rater, "state_dict") else None,
@@ -584,8 +948,21 @@ class ActiveRewardLearner:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore a :meth:`state_dict`; the config must match."""
-        if state["config"] != asdict(self.config):
+        saved, mine = dict(state["config"]), asdict(self.config)
+        if "feedback" not in saved:  # written before feedback kinds: Gaussian ratings
+            if self.feedback_model:
+                raise ValueError(
+                    "the checkpoint was written before feedback kinds and likelihoods, with ratings read as "
+                    "Gaussian; resume it with feedback=ratings likelihood=gaussian"
+                )
+            saved.update({**_PRE_FEEDBACK, "likelihood": mine["likelihood"]})
+        if saved != mine:
             raise ValueError("the checkpoint was written with another configuration; start a new run_dir")
+        if state.get("likelihood", "gaussian") != self.likelihood:
+            raise ValueError(
+                f"the checkpoint read ratings as {state.get('likelihood', 'gaussian')}; this learner reads them as "
+                f"{self.likelihood} (the rater's scale differs): resume with the same rater"
+            )
         mine = None if self.reward_model is None else int(self.reward_model.ratings.numel())
         if state.get("reward_model_ratings") != mine:
             raise ValueError(
@@ -598,8 +975,15 @@ class ActiveRewardLearner:
         self.policy = LinearGaussianPolicy(*state["policy"])
         self.library = OutcomeLibrary.from_state_dict(state["library"])
         self.rollouts = None if state["rollouts"] is None else Rollouts.from_state_dict(state["rollouts"])
+        self.comparisons = [Comparison.from_state_dict(c) for c in state.get("comparisons", [])]
         self.model = None
-        if state["model"] is not None:
+        self._model_points = torch.zeros(0, dtype=torch.long)
+        if state["model"] is not None and self.feedback_model:
+            points, feedback = self._feedback_data()
+            self.model = self._new_feedback_model(points, feedback)
+            self.model.load_checkpoint(state["model"])
+            self._model_points = points
+        elif state["model"] is not None:
             self.model = self._new_model(*self._training_data())
             self.model.load_state_dict(state["model"])
             self.model.eval()
@@ -612,6 +996,11 @@ class ActiveRewardLearner:
         if self.store is not None:
             self.store.verify_library(self.library, iteration=self.iteration)
         self.ratings = self._ratings_from_checkpoint(state["ratings"])
+        self.question_kinds = list(state.get("question_kinds", ["rating"] * len(self.ratings)))
+
+    def _model_state(self) -> dict[str, Any]:
+        """The reward model as a checkpoint keeps it (a FeedbackGP's with its posterior as computed)."""
+        return self.model.checkpoint() if isinstance(self.model, FeedbackGP) else self.model.state_dict()
 
     def _ratings_from_checkpoint(self, entries: list[dict[str, Any]]) -> list[Rating]:
         """The ratings a checkpoint holds (:meth:`Rating.state_dict`).
@@ -650,8 +1039,40 @@ def _check_reward_model(model: Any, task: EpisodicTask) -> None:
 def _hyperparameter_log(model: RewardGP) -> dict[str, float]:
     """The GP hyperparameters to log; only the noise for kernels without one lengthscale per outcome
     (a deep kernel's lengthscales live in its feature space)."""
+    extra = {}
+    if isinstance(model, FeedbackGP):
+        extra = {"comparison_std": float(model.comparison_noise), "tie_band": float(model.tie_band)}
     try:
         h = model.hyperparameters()
     except (TypeError, RuntimeError):
-        return {"noise_std": float(model.noise_std)}
-    return {"signal_std": h.signal_std, "noise_std": h.noise_std, "lengthscale_mean": float(h.lengthscale.mean())}
+        return {"noise_std": float(model.noise_std), **extra}
+    return {
+        "signal_std": h.signal_std,
+        "noise_std": h.noise_std,
+        "lengthscale_mean": float(h.lengthscale.mean()),
+        **extra,
+    }
+
+
+def _check_feedback_setup(
+    config: ActiveConfig, rater: Any, *, reward_model: RewardGP | None, model_factory: Callable[..., Any] | None
+) -> None:
+    """What a FeedbackGP learner refuses, before anything runs."""
+    what = f"feedback={config.feedback}, likelihood={config.likelihood}"
+    if config.feedback != "ratings" and not asker.can_compare(rater):
+        raise ValueError(
+            f"feedback={config.feedback!r} asks for comparisons, and {asker.rater_name(rater)} cannot compare "
+            "two rollouts: pass feedback=ratings, or give it compare(first, second)"
+        )
+    if reward_model is not None:
+        raise ValueError(f"a reward_model to start from is a RewardGP of ratings; {what} learns a FeedbackGP")
+    if model_factory is not None:
+        raise ValueError(
+            f"model_factory builds a RewardGP from ratings; {what} learns a FeedbackGP (its kernel: the "
+            "paper's squared exponential, ard=true for one lengthscale per outcome)"
+        )
+    if config.acquisition == "epd" and config.mode == "active":
+        raise ValueError(
+            f"acquisition=epd conditions a RewardGP on fantasy ratings; {what} learns a FeedbackGP: "
+            "pick another acquisition (ucb, ei, pi, hedge)"
+        )

@@ -27,12 +27,14 @@ from torch import Tensor
 
 from rewardgp._progress import progress as progress_bar
 from rewardgp.acquisition import AcquisitionFactory
-from rewardgp.active import MODES, ActiveConfig, ActiveRewardLearner, IterationStats
+from rewardgp.active import MODES, ActiveConfig, ActiveRewardLearner, IterationStats, rater_scale
 from rewardgp.experiments.registry import RATERS, TASKS, make_rater, make_task
 from rewardgp.experiments.rundir import RunDirectory, RunDirectoryError, RunStopped, check_binding
 from rewardgp.logging import RunLogger, atomic_save, load_checkpoint, write_json
 from rewardgp.logging.embedding import log_reward_model
 from rewardgp.models import RewardGP
+from rewardgp.models.feedback_gp import FeedbackGP
+from rewardgp.raters.feedback import Comparison
 from rewardgp.raters.store import RatingStore
 from rewardgp.tasks.raw import RawOutcomes
 
@@ -44,6 +46,9 @@ REWARD_MODEL = "reward_model.pt"
 #: how answers are read (``iterations`` may grow, never shrink below what was done).
 #: What the reward model sees of a rollout (:attr:`ActiveExperiment.outcomes`).
 OUTCOMES = ("features", "raw")
+
+#: The feedback keys at their defaults (left out of a run directory's binding, as before they existed).
+_FEEDBACK_DEFAULTS = {"feedback": "ratings", "likelihood": "auto", "rating_cost": 1.0, "comparison_cost": 1.0}
 
 UNBOUND_KEYS = frozenset(
     {"iterations", "resume", "progress", "threads", "run_dir", "plot_every", "host", "port", "allow_remote", "token"}
@@ -157,8 +162,36 @@ class ActiveExperiment(ActiveConfig):
             raise ValueError(f"port must be in 0 .. 65535; got {self.port}")
         if self.reward_model is not None and not Path(self.reward_model).is_file():
             raise ValueError(f"reward_model must be a saved reward model file; {self.reward_model} does not exist")
+        if self.likelihood == "bounded" and self.rater == "expert" and self.rater_scale is None:
+            raise ValueError(
+                "likelihood=bounded needs the rater's scale: pass rater_scale=[low,high] (e.g. [0,10]), "
+                "or likelihood=gaussian"
+            )
+        if self.uses_feedback_model(scale_known=self.scale_known) and (self.model != "gp" or self.model_options):
+            raise ValueError(
+                f"model={self.model!r} with model_options={self.model_options} is a RewardGP of ratings read as "
+                f"Gaussian; feedback={self.feedback}, likelihood={self.likelihood} learns a FeedbackGP: "
+                "use model=gp without model_options (ard=true for one lengthscale per outcome), "
+                "or feedback=ratings likelihood=gaussian"
+            )
+        if self.uses_feedback_model(scale_known=self.scale_known) and self.acquisition == "epd":
+            raise ValueError(
+                "acquisition=epd conditions a RewardGP on fantasy ratings; with the rater's scale known "
+                "likelihood=auto reads ratings as bounded (a FeedbackGP): pass likelihood=gaussian or another acquisition"
+            )
+        if self.reward_model is not None and self.uses_feedback_model(scale_known=self.scale_known):
+            raise ValueError(
+                "a reward_model to start from is a RewardGP of ratings read as Gaussian; pass "
+                "feedback=ratings likelihood=gaussian with it"
+            )
         if self.run_dir is None:
             object.__setattr__(self, "run_dir", default_run_dir(self))
+
+    @property
+    def scale_known(self) -> bool:
+        """Whether the rater's scale is known: ``rater_scale`` given, or a person (web, terminal),
+        who rates on a scale (0..10 by default). Your own rater's is known once it is built."""
+        return self.rater_scale is not None or self.rater in ("web", "terminal")
 
     def loop(self) -> ActiveConfig:
         """The loop's configuration (the fields this class inherits)."""
@@ -175,6 +208,9 @@ class ActiveExperiment(ActiveConfig):
         values = {k: v for k, v in asdict(self).items() if k not in UNBOUND_KEYS}
         if values["outcomes"] == "features":  # the default, as run directories before the key were bound
             del values["outcomes"]
+        for key, default in _FEEDBACK_DEFAULTS.items():  # likewise the feedback keys
+            if values[key] == default:
+                del values[key]
         if self.reward_model is not None:
             digest = hashlib.sha256(Path(self.reward_model).read_bytes()).hexdigest()
             values["reward_model"] = {"sha256": digest, "path": self.reward_model}
@@ -182,10 +218,18 @@ class ActiveExperiment(ActiveConfig):
 
 
 def default_run_dir(config: ActiveExperiment) -> str:
-    """``runs/active_reward/TASK_ACQUISITION_lTHRESHOLD_sSEED`` (the trainer's default too)."""
+    """``runs/active_reward/TASK_ACQUISITION_lTHRESHOLD_sSEED`` (the trainer's default too), with
+    ``_raw`` for raw outcomes and :func:`feedback_suffix`."""
     task = config.env_id if config.task == "gym" and config.env_id else config.task.rsplit(":", 1)[-1]
     raw = "" if config.outcomes == "features" else "_raw"
-    return f"runs/active_reward/{task}_{config.label}_l{config.threshold}_s{config.seed}{raw}"
+    return f"runs/active_reward/{task}_{config.label}_l{config.threshold}_s{config.seed}{raw}{feedback_suffix(config)}"
+
+
+def feedback_suffix(config: ActiveConfig) -> str:
+    """``""`` for ratings with the default likelihood, else ``_FEEDBACK`` and/or ``_LIKELIHOOD``."""
+    parts = [config.feedback] if config.feedback != "ratings" else []
+    parts += [config.likelihood] if config.likelihood != "auto" else []
+    return "".join(f"_{p}" for p in parts)
 
 
 @dataclass(frozen=True)
@@ -204,6 +248,12 @@ class ActiveSummary:
         oracle_true_return: The oracle's final true return (``None`` without an oracle).
         gap_closed: ``(final - initial) / (oracle - initial)``.
         ratings_to_95: Questions asked when 95 % of that gap was first closed (``None``: never).
+        queries_to_90: Questions asked when 90 % of that gap was first closed (``None``: never).
+        feedback: What was asked: ``ratings``, ``comparisons`` or ``mixed``.
+        likelihood: How ratings were read, ``gaussian`` or ``bounded`` (``auto`` resolved).
+        rating_queries: Rating questions asked (skipped ones included).
+        comparison_queries: Comparison questions asked (skipped ones included).
+        effort: A person's effort: ``rating_cost`` per rating and ``comparison_cost`` per comparison question.
         candidates: ``current`` or ``all``.
         top_k: How many nominees the lambda test looks at.
         config: The loop's configuration.
@@ -225,6 +275,12 @@ class ActiveSummary:
     oracle_true_return: float | None
     gap_closed: float | None
     ratings_to_95: int | None
+    queries_to_90: int | None
+    feedback: str
+    likelihood: str
+    rating_queries: int
+    comparison_queries: int
+    effort: float
     candidates: str
     top_k: int
     config: dict[str, Any]
@@ -279,9 +335,13 @@ def ratings_to_close(
     return None
 
 
-def _log_marginal_likelihood(model: RewardGP) -> float:
-    """The GP's exact marginal log likelihood per rating, at its current hyperparameters."""
+def _log_marginal_likelihood(model: RewardGP | FeedbackGP) -> float:
+    """The GP's exact marginal log likelihood per rating (a FeedbackGP's Laplace evidence per
+    observation), at its current hyperparameters."""
     from gpytorch.mlls import ExactMarginalLogLikelihood
+
+    if isinstance(model, FeedbackGP):
+        return model.log_marginal_likelihood() / max(model.num_observations, 1)
 
     was_training = model.training
     model.train()
@@ -297,21 +357,37 @@ def _log_marginal_likelihood(model: RewardGP) -> float:
 
 
 def _log_questions(logger: RunLogger, learner: ActiveRewardLearner, first: int, true_return: float) -> None:
-    """Per question: the nominee's sigma/sigma_n (what the lambda rule decided on), its outcome."""
-    for number, rating in enumerate(learner.ratings[first:], start=first + 1):
-        outcome = torch.as_tensor(rating.outcome)
-        names = getattr(learner.task, "outcome_names", None) or [f"o{i}" for i in range(outcome.numel())]
-        logger.scalars(
-            {
-                "question/sigma_over_noise": rating.ratio,
-                "question/acquisition_value": rating.acquisition_value,
-                "question/rating": rating.value,
-                **{f"question/outcome/{name}": float(v) for name, v in zip(names, outcome.tolist(), strict=False)},
-            },
-            number,
-        )
+    """Per question: its kind (0 rating, 1 comparison), the effort spent so far, the nominee's
+    uncertainty over the noise (what the lambda rule decided on), the answer and the outcome (a
+    comparison's: the first's and the second's)."""
+    names = getattr(learner.task, "outcome_names", None)
+    cost = {"rating": learner.config.rating_cost, "comparison": learner.config.comparison_cost}
+    questions = learner.questions()
+    effort = sum(cost[kind] for kind in learner.question_kinds[:first])
+    for number, (kind, answer) in enumerate(
+        zip(learner.question_kinds[first:], questions[first:], strict=True), first + 1
+    ):
+        effort += cost[kind]
+        scalars = {
+            "question/kind": float(kind == "comparison"),
+            "question/effort": effort,
+            "question/sigma_over_noise": answer.ratio,
+            "question/acquisition_value": answer.acquisition_value,
+        }
+        if isinstance(answer, Comparison):
+            scalars["question/comparison"] = answer.answer
+            outcomes = {"first": answer.first_outcome, "second": answer.second_outcome}
+        else:
+            scalars["question/rating"] = answer.value
+            outcomes = {"": answer.outcome}
+        for part, outcome in outcomes.items():
+            labels = names or [f"o{i}" for i in range(len(outcome))]
+            prefix = f"question/outcome/{part}/" if part else "question/outcome/"
+            scalars.update({f"{prefix}{name}": float(v) for name, v in zip(labels, outcome, strict=False)})
+        logger.scalars(scalars, number)
     if learner.num_queries > first:
         logger.scalars({"return/true_vs_ratings": true_return}, learner.num_queries)
+        logger.scalars({"return/true_vs_effort": true_return}, round(learner.effort))
 
 
 def run_learner(
@@ -363,6 +439,10 @@ def run_learner(
                 "return/predicted": stats.predicted_return,
                 "queries/total": stats.queries,
                 "queries/new_ratings": stats.new_ratings,
+                "queries/new_comparisons": stats.new_comparisons,
+                "queries/ratings": stats.rating_queries,
+                "queries/comparisons": stats.comparison_queries,
+                "queries/effort": stats.effort,
                 "reps/eta": stats.eta,
                 "reps/kl": stats.reps_kl,
                 "policy/kl": stats.policy_kl,
@@ -458,7 +538,13 @@ def run(
         rater = make_rater(config, task) if own_rater else rater
         if reward_model is None and config.reward_model is not None:
             reward_model = load_reward_model(config.reward_model)
-        if model_factory is None and reward_model is None:
+        feedback_model = config.uses_feedback_model(scale_known=rater_scale(rater) is not None)
+        if feedback_model and (config.model != "gp" or config.model_options):
+            raise ValueError(
+                f"model={config.model!r} is a RewardGP of ratings read as Gaussian; the rater's scale is known, so "
+                "likelihood=auto reads ratings as bounded with a FeedbackGP: pass likelihood=gaussian, or model=gp"
+            )
+        if model_factory is None and reward_model is None and not feedback_model:
             model_factory = model_factory_of(config)
         loop = config.loop()
 
@@ -563,10 +649,11 @@ def _summarize(
     oracle_final = oracle_history[-1]["true_return"] if oracle_history else None
     if config.mode == "oracle":
         oracle_final = final
-    gap = ratings = None
+    gap = ratings = to_90 = None
     if oracle_final is not None and oracle_final != initial:
         gap = (final - initial) / (oracle_final - initial)
         ratings = ratings_to_close(history, initial=initial, target=oracle_final)
+        to_90 = ratings_to_close(history, initial=initial, target=oracle_final, fraction=0.9)
     return ActiveSummary(
         acquisition=config.label,
         threshold=config.threshold,
@@ -579,6 +666,12 @@ def _summarize(
         oracle_true_return=oracle_final,
         gap_closed=gap,
         ratings_to_95=ratings,
+        queries_to_90=to_90,
+        feedback=config.feedback,
+        likelihood=learner.likelihood,
+        rating_queries=len(learner.ratings),
+        comparison_queries=len(learner.comparisons),
+        effort=learner.effort,
         candidates=config.candidates,
         top_k=config.top_k,
         config=asdict(config.loop()),

@@ -17,8 +17,10 @@ so ``W = -Hessian`` is positive semi-definite and Newton's method finds the mode
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import gpytorch
 import torch
@@ -27,11 +29,13 @@ from botorch.models.transforms.input import InputTransform, Normalize
 from botorch.posteriors.gpytorch import GPyTorchPosterior
 from gpytorch.distributions import MultivariateNormal
 from gpytorch.kernels import Kernel
+from gpytorch.priors import LogNormalPrior
 from linear_operator.operators import DenseLinearOperator
 from torch import Tensor
 from torch.func import functional_call
 
 from rewardgp._checks import as_tensor, check_finite, check_like
+from rewardgp.models.gp import REFIT_RULE, Hyperparameters, RefitRule
 from rewardgp.models.kernels import squared_exponential
 from rewardgp.optim import Constraint, Interval, Positive, minimize
 
@@ -187,10 +191,11 @@ class FeedbackGP(Model):
         input_transform: InputTransform | None = None,
         normalize_inputs: bool = True,
         rating_noise: float | None = None,
-        comparison_noise: float = math.sqrt(2.0),
+        comparison_noise: float | None = None,
         learn_comparison_noise: bool | None = None,
         priors: bool = True,
         noise_lower: float = 1e-3,
+        ard: bool = False,
     ) -> None:
         """A feedback GP on ``points``, unfitted (call :meth:`fit`).
 
@@ -207,7 +212,9 @@ class FeedbackGP(Model):
                 to the unit cube.
             rating_noise: The initial ``sigma_n`` (rating units); default a third of the
                 ratings' standard deviation.
-            comparison_noise: ``s``, the comparison noise on the difference (initial value).
+            comparison_noise: ``s``, the comparison noise on the difference (initial value);
+                default ``sqrt(2)`` times the initial ``sigma_n`` with ratings (a comparison read as
+                the difference of two ratings), ``sqrt(2)`` without (unit noise per item).
             learn_comparison_noise: Fit ``s``; by default only when there are ratings too
                 (with comparisons alone it is not identifiable from the outputscale).
             priors: Weak priors, as :class:`~rewardgp.models.RewardGP`'s: the default kernel's
@@ -216,11 +223,23 @@ class FeedbackGP(Model):
                 (``sigma_n -> 0``).
             noise_lower: Lower bound of ``sigma_n`` in units of the ratings' standard
                 deviation (and of ``s``, absolute): the mode search needs ``W`` bounded.
+            ard: With the default kernel, one lengthscale per outcome dimension.
 
         Raises:
             ValueError: No feedback at all, or feedback that does not fit ``points``.
         """
         super().__init__()
+        self._config = {
+            "covar_module": None if covar_module is None else copy.deepcopy(covar_module),
+            "input_transform": input_transform,
+            "normalize_inputs": normalize_inputs,
+            "rating_noise": rating_noise,
+            "comparison_noise": comparison_noise,
+            "learn_comparison_noise": learn_comparison_noise,
+            "priors": priors,
+            "noise_lower": noise_lower,
+            "ard": ard,
+        }
         points = as_tensor("points", points, ndim=2)
         if not points.is_floating_point():
             raise ValueError(f"points must be floating point; got {points.dtype}")
@@ -281,10 +300,24 @@ class FeedbackGP(Model):
             input_transform = Normalize(d=d, bounds=bounds)
         self.input_transform = input_transform
         if covar_module is None:
-            covar_module = squared_exponential(d, lengthscale_prior=priors).to(**like)
+            covar_module = squared_exponential(d, ard=ard, lengthscale_prior=priors).to(**like)
             covar_module.outputscale = torch.tensor(spread**2, **like)
+            if priors and not has_ratings:
+                # Comparisons alone hardly identify the reward's scale against the fixed noise (one
+                # comparison's evidence is 1/2 at every outputscale). The prior is RewardGP's on the
+                # noise-to-signal variance ratio, LogNormal(-4, 1), inverted: LogNormal(4, 1) on the
+                # outputscale in units of the per-item noise variance; the start is its mode.
+                covar_module.register_prior(
+                    "outputscale_prior",
+                    LogNormalPrior(loc=4.0, scale=1.0),
+                    lambda m: m.outputscale,
+                    lambda m, v: m._set_outputscale(v),
+                )
+                covar_module.outputscale = torch.tensor(math.exp(3.0), **like)
         self.covar_module = covar_module.to(**like)
         noise = spread / 3 if rating_noise is None else float(rating_noise)
+        if comparison_noise is None:
+            comparison_noise = math.sqrt(2.0) * (noise if has_ratings else 1.0)
         self.log_rating_noise = torch.nn.Parameter(torch.tensor(math.log(noise), **like))
         self.log_comparison_noise = torch.nn.Parameter(torch.tensor(math.log(comparison_noise), **like))
         has_ties = bool(self._ties.any())
@@ -307,11 +340,17 @@ class FeedbackGP(Model):
             "log_tie_band": math.log(1e-6),
         }
         self._mode: Tensor | None = None  # a = K^-1 (f_hat - m) at the latest mode, a warm start
+        self._feedback = {"ratings": ratings, "bounded": bounded, "comparisons": comparisons}
         self.update()
 
     @property
     def points(self) -> Tensor:
         """The distinct training outcomes, ``n x d``."""
+        return self._points
+
+    @property
+    def datapoints(self) -> Tensor:
+        """The points under ``PairwiseGP``'s name, which BoTorch's preference acquisitions read (EUBO)."""
         return self._points
 
     @property
@@ -343,6 +382,142 @@ class FeedbackGP(Model):
     def latent_mode(self) -> Tensor:
         """``f_hat``, the posterior mode of the latent reward at the points, ``n``."""
         return (self.prior_mean.detach() + self._u).clone()
+
+    @property
+    def noise_std(self) -> Tensor:
+        """``sigma_n`` (as :attr:`rating_noise`): what the lambda rule of a rating compares with."""
+        return self.rating_noise
+
+    @property
+    def outcome_dim(self) -> int:
+        """The outcome dimension ``d``."""
+        return self._points.shape[-1]
+
+    @property
+    def num_observations(self) -> int:
+        """Ratings (raw and bounded) and comparisons the model was given."""
+        return int(self._gauss_idx.numel() + self._int_idx.numel() + self._pairs.shape[0])
+
+    def predict(self, outcomes: Tensor) -> tuple[Tensor, Tensor]:
+        """Posterior mean and standard deviation of the latent reward at ``m x d`` outcomes, each ``m``.
+
+        ``std`` excludes the rating noise (as :meth:`rewardgp.models.RewardGP.predict`).
+        """
+        outcomes = as_tensor("outcomes", outcomes, ndim=2)
+        if outcomes.shape[-1] != self.outcome_dim:
+            raise ValueError(
+                f"outcomes must have {self.outcome_dim} columns (the outcome dimension); got {tuple(outcomes.shape)}"
+            )
+        check_like("outcomes", outcomes, self._points, "the model's points")
+        with torch.no_grad():
+            x = self._inputs(outcomes)
+            f = self._inputs(self._points)
+            with gpytorch.settings.lazily_evaluate_kernels(False):
+                k_xf = self.covar_module(x, f).to_dense()
+                k_diag = self.covar_module(x, x, diag=True)
+            mean = self.prior_mean.detach() + k_xf @ self._a
+            variance = k_diag - ((k_xf @ self._P) * k_xf).sum(-1)
+        return mean, variance.clamp_min(0.0).sqrt()
+
+    def hyperparameters(self) -> Hyperparameters:
+        """Signal and rating noise standard deviations and the lengthscales in raw outcome units
+        (the default, scaled kernel only)."""
+        kernel = self.covar_module
+        base = getattr(kernel, "base_kernel", None)
+        if base is None or base.lengthscale is None:
+            raise TypeError("hyperparameters() needs a ScaleKernel over a kernel with a lengthscale")
+        lengthscale = base.lengthscale.detach().reshape(-1).expand(self.outcome_dim)
+        if isinstance(self.input_transform, Normalize):
+            lengthscale = lengthscale * self.input_transform.coefficient.detach().reshape(-1)
+        return Hyperparameters(
+            signal_std=float(kernel.outputscale.detach().sqrt()),
+            lengthscale=lengthscale.clone(),
+            noise_std=float(self.rating_noise),
+        )
+
+    def new_like(
+        self,
+        points: Tensor,
+        *,
+        ratings: Ratings | None = None,
+        bounded: BoundedRatings | None = None,
+        comparisons: Comparisons | None = None,
+    ) -> FeedbackGP:
+        """A new, unfitted model of this configuration on other feedback (a kernel given is copied)."""
+        config = {k: copy.deepcopy(v) if isinstance(v, torch.nn.Module) else v for k, v in self._config.items()}
+        return type(self)(points, ratings=ratings, bounded=bounded, comparisons=comparisons, **config)
+
+    def with_feedback(
+        self,
+        points: Tensor,
+        *,
+        ratings: Ratings | None = None,
+        bounded: BoundedRatings | None = None,
+        comparisons: Comparisons | None = None,
+    ) -> FeedbackGP:
+        """A model of this configuration on other feedback, with the hyperparameters this one fitted (no fit)."""
+        new = self.new_like(points, ratings=ratings, bounded=bounded, comparisons=comparisons)
+        params = dict(self.named_parameters())
+        with torch.no_grad():
+            for name, value in new.named_parameters():
+                if name in self._learned:
+                    value.copy_(params[name].detach())
+            if "log_comparison_noise" in new._learned - self._learned and "log_rating_noise" in self._learned:
+                # The first comparisons beside fitted ratings: start s as the difference of two ratings'.
+                new.log_comparison_noise.copy_(self.log_rating_noise.detach() + 0.5 * math.log(2.0))
+        new.update()
+        return new
+
+    def refit(
+        self,
+        points: Tensor,
+        *,
+        ratings: Ratings | None = None,
+        bounded: BoundedRatings | None = None,
+        comparisons: Comparisons | None = None,
+        rule: RefitRule = REFIT_RULE,
+    ) -> FeedbackGP:
+        """A model of this configuration fitted to other feedback: warm (these hyperparameters) and,
+        where ``rule`` says (:class:`~rewardgp.models.gp.RefitRule`: while observations are few and at
+        each power of two), fresh too; the higher evidence wins. A function of the feedback and
+        these hyperparameters alone, so a resumed run refits alike."""
+        feedback = {"ratings": ratings, "bounded": bounded, "comparisons": comparisons}
+        starts = [lambda: self.with_feedback(points, **feedback)]
+        after = sum(0 if v is None else _count(v) for v in feedback.values())
+        if rule.fresh_start_due(self.num_observations, after):
+            starts.append(lambda: self.new_like(points, **feedback))
+        candidates = []
+        for start in starts:
+            try:
+                model = start().fit()
+                candidates.append((model.log_marginal_likelihood(), model))
+            except (RuntimeError, ValueError, torch.linalg.LinAlgError):  # a failed fit is not a candidate
+                continue
+        if not candidates:
+            return self.with_feedback(points, **feedback)
+        return max(candidates, key=lambda c: c[0])[1]
+
+    def checkpoint(self) -> dict[str, Any]:
+        """The hyperparameters and the posterior as computed (mode, solves): :meth:`load_checkpoint`
+        on a model of the same feedback restores it bit for bit, without a new mode search."""
+        return {
+            "parameters": {name: p.detach().clone() for name, p in self.named_parameters()},
+            "mode": None if self._mode is None else self._mode.clone(),
+            "u": self._u.clone(),
+            "a": self._a.clone(),
+            "P": self._P.clone(),
+        }
+
+    def load_checkpoint(self, state: dict[str, Any]) -> None:
+        """Restore a :meth:`checkpoint` of a model of the same points and feedback."""
+        params = dict(self.named_parameters())
+        if set(state["parameters"]) != set(params) or state["u"].shape != self._u.shape:
+            raise ValueError("the checkpoint is of a FeedbackGP with other parameters or points")
+        with torch.no_grad():
+            for name, value in state["parameters"].items():
+                params[name].copy_(value)
+        self._mode = None if state["mode"] is None else state["mode"].clone()
+        self._u, self._a, self._P = state["u"].clone(), state["a"].clone(), state["P"].clone()
 
     def _inputs(self, X: Tensor) -> Tensor:
         return X if self.input_transform is None else self.input_transform.transform(X)
@@ -548,6 +723,10 @@ class FeedbackGP(Model):
         if posterior_transform is not None:
             return posterior_transform(posterior)
         return posterior
+
+
+def _count(feedback: Ratings | BoundedRatings | Comparisons) -> int:
+    return int(feedback.pairs.shape[0] if isinstance(feedback, Comparisons) else feedback.values.shape[0])
 
 
 def _check_rated(name: str, indices: object, values: object, points: Tensor) -> tuple[Tensor, Tensor]:
