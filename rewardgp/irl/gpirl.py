@@ -43,7 +43,7 @@ from torch import Tensor
 from rewardgp._progress import progress as _progress
 from rewardgp.irl._report import ObjectiveReport
 from rewardgp.irl.demonstrations import Demonstration
-from rewardgp.irl.maxent import SoftLikelihood, check_features
+from rewardgp.irl.maxent import SoftLikelihood, check_features, stopping_tolerances
 from rewardgp.irl.mdp import TabularMDP
 from rewardgp.models.kernels import GPIRLKernel
 from rewardgp.optim import OptimizeResult, minimize
@@ -67,7 +67,12 @@ class GPIRLConfig:
         final_tolerance: The same for the finishing run (reference: ``1e-5``).
         restart_max_iter: L-BFGS iterations per start (reference: 2000).
         final_max_iter: L-BFGS iterations of the finishing run (reference: 2000).
-        tolerance: Soft value iteration's tolerance inside the objective.
+        tolerance_change: Every run also stops when an iteration changes the objective by less
+            than this many nats per demonstrated step (:func:`~rewardgp.irl.maxent.stopping_tolerances`):
+            the finishing run's last hundreds of iterations creep along directions that no
+            longer change the learned reward's policy (README, "Inverse RL: run times").
+        tolerance: Soft value iteration's tolerance inside the objective; ``None``: the one
+            ``tolerance_change`` needs (:func:`~rewardgp.irl.maxent.stopping_tolerances`).
     """
 
     inducing_count: int = 64
@@ -79,14 +84,16 @@ class GPIRLConfig:
     final_tolerance: float = 1e-5
     restart_max_iter: int = 2000
     final_max_iter: int = 2000
-    tolerance: float = 1e-10
+    tolerance_change: float = 1e-7
+    tolerance: float | None = None
 
     def __post_init__(self) -> None:
         if self.inducing_count < 1 or self.initial_rewards < 1:
             raise ValueError(
                 f"inducing_count and initial_rewards must be >= 1; got {self.inducing_count}, {self.initial_rewards}"
             )
-        for name in ("noise", "ard_init", "signal_init", "restart_tolerance", "final_tolerance", "tolerance"):
+        positive = ("noise", "ard_init", "signal_init", "restart_tolerance", "final_tolerance", "tolerance_change")
+        for name in positive + (("tolerance",) if self.tolerance is not None else ()):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0; got {getattr(self, name)}")
 
@@ -190,7 +197,8 @@ def gpirl(
     x_u = features[s_u.to(device)]
     m = x_u.shape[0]
     kernel = GPIRLKernel(dim, noise=config.noise).to(dtype=dtype, device=device)
-    likelihood = SoftLikelihood(mdp, demonstrations, tolerance=config.tolerance)
+    change, needed = stopping_tolerances(demonstrations, config.tolerance_change)
+    likelihood = SoftLikelihood(mdp, demonstrations, tolerance=needed if config.tolerance is None else config.tolerance)
 
     def objective(params: dict[str, Tensor]) -> Tensor:
         return -log_posterior(params)
@@ -232,7 +240,7 @@ def gpirl(
         restart_tolerance_grad=loose,
         max_iter=config.restart_max_iter,
         tolerance_grad=loose,
-        tolerance_change=1e-9,
+        tolerance_change=change,
     )
     start_values = [-v for v in (first.restart_values or (first.value,))]
     if callback is not None:
@@ -251,7 +259,7 @@ def gpirl(
         restart_tolerance_grad=loose,
         max_iter=config.final_max_iter,
         tolerance_grad=config.final_tolerance / n_params,
-        tolerance_change=1e-9,
+        tolerance_change=change,
     )
     bar.close()
     start_values.append(-final.restart_values[1])
