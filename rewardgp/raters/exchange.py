@@ -1,4 +1,4 @@
-"""Ratings out of a store and into another: CSV or JSON lines, with their outcome features.
+"""Ratings and comparisons out of a store and into another: CSV or JSON lines, with their outcome features.
 
 :func:`export_ratings` writes every answer of a :class:`~rewardgp.raters.store.RatingStore`
 with the outcome features of the rated rollout; :func:`import_ratings` adds such a file's
@@ -19,6 +19,17 @@ must be read, in plain decimal notation (``-0.25``, ``1e-05``; not ``inf``, ``na
 a number, ``1.0`` not an integer, ``null`` not a name). Files are UTF-8, with or without the
 byte-order mark that spreadsheet tools write.
 
+Comparisons. A store with comparisons exports them too, in the order asked among the
+ratings. In JSON lines a comparison is a record with ``"question": "comparison"`` and the
+fields of :class:`~rewardgp.raters.feedback.Comparison`: ``query_id, first_id, second_id,
+iteration, kind, answer`` (1 first better, -1 second better, 0 about equal, ``null``
+skipped), ``rater, time, acquisition_value, ratio, first_outcome, second_outcome``. In CSV the
+file then has three more columns, ``question`` (``rating`` or ``comparison``),
+``second_rollout_id`` and ``second_outcome_0 .. second_outcome_{d-1}`` (empty on a rating's
+row); on a comparison's row ``rollout_id`` and ``outcome_i`` are the first rollout's and
+``value`` is the answer code. A store without comparisons exports exactly as before, and files
+without these columns or records (those of earlier versions) import as ratings.
+
 Spreadsheets run a cell that begins with ``=``, ``+``, ``-``, ``@``, a tab or a carriage
 return as a formula. So the CSV export writes a text field (``kind``, ``rater``) that begins
 with one of these, or with ``'``, behind a leading ``'``, the spreadsheet's own mark for
@@ -37,12 +48,14 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from rewardgp.raters.feedback import Rating
+from rewardgp.raters.feedback import Comparison, Rating
 from rewardgp.raters.store import RatingStore
 
 EXPORT_FORMATS = ("csv", "jsonl")
 FIELDS = ("query_id", "rollout_id", "iteration", "kind", "value", "rater", "time")
 NOMINATION_FIELDS = ("acquisition_value", "ratio")  # optional on import: nan when absent
+COMPARISON_COLUMNS = ("question", "second_rollout_id")  # CSV, with second_outcome_i, when there are comparisons
+QUESTION_TYPES = ("rating", "comparison")
 _INTEGER_FIELDS = ("query_id", "rollout_id", "iteration")
 _FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
 _TEXT_MARK = "'"
@@ -73,12 +86,12 @@ def _neutralised(text: str) -> str:
 
 
 def export_ratings(store: RatingStore, path: str | Path, *, format: str | None = None) -> Path:
-    """Write every answer in ``store`` with its outcome features to CSV or JSON lines.
+    """Write every answer in ``store`` (ratings and comparisons) with its outcome features to CSV or JSON lines.
 
     Columns (CSV) or keys (JSON lines): ``query_id, rollout_id, iteration, kind, value``
     (empty / ``null`` when skipped), ``rater, time, acquisition_value, ratio`` (empty /
     ``null`` when not nominated) and the outcome, as ``outcome_0 .. outcome_{d-1}`` columns or
-    an ``outcome`` list. CSV text fields that a spreadsheet would
+    an ``outcome`` list; comparisons as the module's docstring says. CSV text fields that a spreadsheet would
     run as a formula are written behind a ``'`` (see the module's docstring).
 
     Args:
@@ -91,34 +104,63 @@ def export_ratings(store: RatingStore, path: str | Path, *, format: str | None =
     """
     path = Path(path)
     format = _format_of(path, format)
-    rows = store.ratings()
+    rows: list[Rating | Comparison] = sorted([*store.ratings(), *store.comparisons()], key=lambda r: r.query_id)
+    pairs = any(isinstance(r, Comparison) for r in rows)
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("w", newline="", encoding="utf-8") as f:
         if format == "jsonl":
             for r in rows:
-                record = {
-                    "query_id": r.query_id,
-                    "rollout_id": r.rollout_id,
-                    "iteration": r.iteration,
-                    "kind": r.kind,
-                    "value": _nan_to_none(r.value),
-                    "rater": r.rater,
-                    "time": r.time,
-                    **{name: _nan_to_none(getattr(r, name)) for name in NOMINATION_FIELDS},
-                    "outcome": list(r.outcome),
-                }
+                if isinstance(r, Comparison):
+                    record = {
+                        "question": "comparison",
+                        "query_id": r.query_id,
+                        "first_id": r.first_id,
+                        "second_id": r.second_id,
+                        "iteration": r.iteration,
+                        "kind": r.kind,
+                        "answer": _nan_to_none(r.answer),
+                        "rater": r.rater,
+                        "time": r.time,
+                        **{name: _nan_to_none(getattr(r, name)) for name in NOMINATION_FIELDS},
+                        "first_outcome": list(r.first_outcome),
+                        "second_outcome": list(r.second_outcome),
+                    }
+                else:
+                    record = {
+                        "query_id": r.query_id,
+                        "rollout_id": r.rollout_id,
+                        "iteration": r.iteration,
+                        "kind": r.kind,
+                        "value": _nan_to_none(r.value),
+                        "rater": r.rater,
+                        "time": r.time,
+                        **{name: _nan_to_none(getattr(r, name)) for name in NOMINATION_FIELDS},
+                        "outcome": list(r.outcome),
+                    }
                 f.write(json.dumps(record) + "\n")
         else:
-            d = len(rows[0].outcome) if rows else 0
+            d = (len(rows[0].outcome) if isinstance(rows[0], Rating) else len(rows[0].first_outcome)) if rows else 0
             writer = csv.writer(f)
-            writer.writerow([*FIELDS, *NOMINATION_FIELDS, *(f"outcome_{i}" for i in range(d))])
+            header = [*FIELDS, *NOMINATION_FIELDS, *(f"outcome_{i}" for i in range(d))]
+            if pairs:
+                header += [*COMPARISON_COLUMNS, *(f"second_outcome_{i}" for i in range(d))]
+            writer.writerow(header)
             for r in rows:
-                writer.writerow(
-                    [r.query_id, r.rollout_id, r.iteration, _neutralised(r.kind), _csv_number(r.value)]
+                comparison = isinstance(r, Comparison)
+                first, value, outcome = (
+                    (r.first_id, r.answer, r.first_outcome) if comparison else (r.rollout_id, r.value, r.outcome)
+                )
+                row = (
+                    [r.query_id, first, r.iteration, _neutralised(r.kind), _csv_number(value)]
                     + [_neutralised(r.rater), repr(r.time)]
                     + [_csv_number(getattr(r, name)) for name in NOMINATION_FIELDS]
-                    + [repr(v) for v in r.outcome]
+                    + [repr(v) for v in outcome]
                 )
+                if comparison:
+                    row += ["comparison", r.second_id, *(repr(v) for v in r.second_outcome)]
+                elif pairs:
+                    row += ["rating", "", *([""] * d)]
+                writer.writerow(row)
     return path
 
 
@@ -149,7 +191,17 @@ def import_ratings(store: RatingStore, path: str | Path, *, format: str | None =
 
 
 def read_ratings(path: str | Path, *, format: str | None = None) -> list[Rating]:
-    """The answers in a file written by :func:`export_ratings` (CSV or JSON lines).
+    """The ratings in a file written by :func:`export_ratings` (CSV or JSON lines); see :func:`read_answers`."""
+    return [a for a in read_answers(path, format=format) if isinstance(a, Rating)]
+
+
+def read_comparisons(path: str | Path, *, format: str | None = None) -> list[Comparison]:
+    """The comparisons in a file written by :func:`export_ratings`; see :func:`read_answers`."""
+    return [a for a in read_answers(path, format=format) if isinstance(a, Comparison)]
+
+
+def read_answers(path: str | Path, *, format: str | None = None) -> list[Rating | Comparison]:
+    """The answers in a file written by :func:`export_ratings` (CSV or JSON lines), in its order.
 
     Raises:
         ValueError: Naming the line and the field, if a record lacks a field, has a value
@@ -160,22 +212,23 @@ def read_ratings(path: str | Path, *, format: str | None = None) -> list[Rating]
     return [answer for _, answer in _read(path, _format_of(path, format))]
 
 
-def _read(path: Path, format: str) -> list[tuple[int, Rating]]:
+def _read(path: Path, format: str) -> list[tuple[int, Rating | Comparison]]:
     """``(line, answer)`` of every record in the file, each checked on its own and against the first."""
     text = _text(path)
     raw = _jsonl_records(path, text) if format == "jsonl" else _csv_records(path, text)
-    out = []
+    out: list[tuple[int, Rating | Comparison]] = []
+    d = None
     for line, fields in raw:
-        answer = Rating(**fields)
+        answer = Comparison(**fields) if "first_id" in fields else Rating(**fields)
         try:
             answer.validate()
         except ValueError as err:
             raise ValueError(f"{path}, line {line}, {err}") from err
-        if out and len(answer.outcome) != len(out[0][1].outcome):
-            raise ValueError(
-                f"{path}, line {line}, field 'outcome': {len(answer.outcome)} features, "
-                f"but line {out[0][0]} has {len(out[0][1].outcome)}"
-            )
+        n = len(answer.outcome) if isinstance(answer, Rating) else len(answer.first_outcome)
+        if d is not None and n != d[1]:
+            name = "outcome" if isinstance(answer, Rating) else "first_outcome"
+            raise ValueError(f"{path}, line {line}, field {name!r}: {n} features, but line {d[0]} has {d[1]}")
+        d = d or (line, n)
         out.append((line, answer))
     return out
 
@@ -220,18 +273,28 @@ def _jsonl_fields(path: Path, line: int, obj: dict[str, Any]) -> dict[str, Any]:
             raise ValueError(f"{path}, line {line}, field {name!r}: must be {expected}; got {value!r}")
         return value
 
-    fields: dict[str, Any] = {name: field(name, _is_json_integer, "an integer") for name in _INTEGER_FIELDS}
+    def numbers(name: str) -> tuple[float, ...]:
+        value = field(name, lambda v: isinstance(v, list) and all(map(_is_json_number, v)), "a list of numbers")
+        return tuple(_to_float(v) for v in value)
+
+    question = obj.get("question", "rating")
+    if question not in QUESTION_TYPES:
+        raise ValueError(f"{path}, line {line}, field 'question': must be one of {QUESTION_TYPES}; got {question!r}")
+    comparison = question == "comparison"
+    integers = ("query_id", "first_id", "second_id", "iteration") if comparison else _INTEGER_FIELDS
+    fields: dict[str, Any] = {name: field(name, _is_json_integer, "an integer") for name in integers}
     fields["kind"] = field("kind", _is_str, "text")
-    value = field("value", lambda v: v is None or _is_json_number(v), "a number or null (skipped)")
-    fields["value"] = math.nan if value is None else _to_float(value)
+    name = "answer" if comparison else "value"
+    value = field(name, lambda v: v is None or _is_json_number(v), "a number or null (skipped)")
+    fields[name] = math.nan if value is None else _to_float(value)
     fields["rater"] = field("rater", _is_str, "text")
     fields["time"] = _to_float(field("time", _is_json_number, "a number"))
     for name in NOMINATION_FIELDS:
         if name in obj:
             value = field(name, lambda v: v is None or _is_json_number(v), "a number or null (not nominated)")
             fields[name] = math.nan if value is None else _to_float(value)
-    outcome = field("outcome", lambda v: isinstance(v, list) and all(map(_is_json_number, v)), "a list of numbers")
-    fields["outcome"] = tuple(_to_float(v) for v in outcome)
+    for name in ("first_outcome", "second_outcome") if comparison else ("outcome",):
+        fields[name] = numbers(name)
     return fields
 
 
@@ -292,6 +355,15 @@ def _csv_columns(path: Path, header: list[str]) -> dict[str, int]:
             f"{path}, line 1, field 'outcome': the outcome columns must be outcome_0 .. outcome_{{d-1}}, d >= 1; "
             f"got {outcome}"
         )
+    second = [name for name in columns if name.startswith("second_outcome_")]
+    pairs = [name for name in COMPARISON_COLUMNS if name in columns]
+    if (second or pairs) and (
+        len(pairs) != len(COMPARISON_COLUMNS) or sorted(second) != sorted(f"second_{n}" for n in expected)
+    ):
+        raise ValueError(
+            f"{path}, line 1, field 'second_outcome': a file with comparisons has the columns question, "
+            f"second_rollout_id and second_outcome_0 .. second_outcome_{len(outcome) - 1}; got {pairs + second}"
+        )
     return columns
 
 
@@ -315,7 +387,10 @@ def _csv_fields(path: Path, line: int, row: list[str], columns: dict[str, int]) 
         return value[1:] if value.startswith(_TEXT_MARK) else value  # the export's mark (module docstring)
 
     d = sum(name.startswith("outcome_") for name in columns)
-    return {
+    question = text("question") if "question" in columns else "rating"
+    if question not in QUESTION_TYPES:
+        raise ValueError(f"{path}, line {line}, field 'question': must be one of {QUESTION_TYPES}; got {question!r}")
+    fields = {
         **{name: integer(name) for name in _INTEGER_FIELDS},
         "kind": text("kind"),
         "value": number("value", empty=math.nan),
@@ -323,4 +398,24 @@ def _csv_fields(path: Path, line: int, row: list[str], columns: dict[str, int]) 
         "time": number("time"),
         **{name: number(name, empty=math.nan) for name in NOMINATION_FIELDS if name in columns},
         "outcome": tuple(number(f"outcome_{i}") for i in range(d)),
+    }
+    if question == "rating":
+        for name in ("second_rollout_id", *(f"second_outcome_{i}" for i in range(d))):
+            if name in columns and row[columns[name]] != "":
+                raise ValueError(
+                    f"{path}, line {line}, field {name!r}: must be empty on a rating's row; got {row[columns[name]]!r}"
+                )
+        return fields
+    return {
+        "query_id": fields["query_id"],
+        "first_id": fields.pop("rollout_id"),
+        "second_id": integer("second_rollout_id"),
+        "iteration": fields["iteration"],
+        "kind": fields["kind"],
+        "answer": fields["value"],
+        "rater": fields["rater"],
+        "time": fields["time"],
+        **{name: fields[name] for name in NOMINATION_FIELDS if name in fields},
+        "first_outcome": fields["outcome"],
+        "second_outcome": tuple(number(f"second_outcome_{i}") for i in range(d)),
     }

@@ -973,96 +973,71 @@ class RatingStore:
             torch.tensor([c.answer for c in answered], dtype=torch.float64),
         )
 
-    def record_comparisons(self, answers: Sequence[Comparison], *, origins: Sequence[str] | None = None) -> int:
-        """Record comparisons answered elsewhere (another store's export) with their rollouts' outcomes.
-
-        All or none, in one transaction, with the checks of :meth:`record_answers`: each answer
-        must pass :meth:`Comparison.validate` with outcomes of the store's dimension; a rollout
-        already in the store must have the same outcome, and the same question (iteration and
-        pair) answered there the same answer (it is then not added again).
-
-        Returns:
-            How many answers were new.
-
-        Raises:
-            ValueError: Naming the answer's origin and the field; nothing is changed.
-        """
-        answers = list(answers)
-        origins = [f"comparison {i}" for i in range(len(answers))] if origins is None else list(origins)
-        if len(origins) != len(answers):
-            raise ValueError(f"origins must have length {len(answers)} like answers; got {len(origins)}")
-        for r, origin in zip(answers, origins, strict=True):
-            try:
-                r.validate()
-            except ValueError as err:
-                raise ValueError(f"{origin}, {err}; nothing was changed") from err
-        added = 0
-        with self._transaction() as c:
-            first = c.execute("SELECT outcome FROM rollouts LIMIT 1").fetchone()
-            dimension = len(json.loads(first[0])) if first is not None else None
-            for r, origin in zip(answers, origins, strict=True):
-                dimension = len(r.first_outcome) if dimension is None else dimension
-                for name, rid, outcome in (
-                    ("first_outcome", r.first_id, r.first_outcome),
-                    ("second_outcome", r.second_id, r.second_outcome),
-                ):
-                    if len(outcome) != dimension:
-                        raise ValueError(
-                            f"{origin}, field {name!r}: {len(outcome)} features, but the outcomes in {self.path} "
-                            f"have {dimension}; nothing was changed"
-                        )
-                    old = c.execute("SELECT outcome FROM rollouts WHERE rollout_id = ?", (rid,)).fetchone()
-                    if old is None:
-                        row = {"rollout_id": rid, "iteration": r.iteration, "outcome": json.dumps(list(outcome))}
-                        insert(c, "rollouts", row)
-                    elif tuple(json.loads(old[0])) != tuple(float(v) for v in outcome):
-                        raise ValueError(
-                            f"{origin}, field {name!r}: rollout {rid} has another outcome in the store "
-                            f"{self.path}; nothing was changed"
-                        )
-                q = c.execute(
-                    "SELECT q.query_id, q.status, c.answer FROM queries q LEFT JOIN comparisons c"
-                    " ON c.query_id = q.query_id WHERE q.iteration = ? AND q.rollout_id = ? AND q.second_rollout_id = ?",
-                    (r.iteration, r.first_id, r.second_id),
-                ).fetchone()
-                if q is not None:
-                    same = q["status"] != "open" and ((q["answer"] is None and r.skipped) or q["answer"] == r.answer)
-                    if not same:
-                        stored = "open" if q["status"] == "open" else _none_to_nan(q["answer"])
-                        raise ValueError(
-                            f"{origin}, field 'answer': rollouts {r.first_id} and {r.second_id} (iteration "
-                            f"{r.iteration}) are compared {r.answer} here but {stored} in the store {self.path}; "
-                            "nothing was changed"
-                        )
-                    continue
-                question = {
-                    "rollout_id": r.first_id,
-                    "second_rollout_id": r.second_id,
-                    "iteration": r.iteration,
-                    "kind": r.kind,
-                    "acquisition_value": _nan_to_none(r.acquisition_value),
-                    "ratio": _nan_to_none(r.ratio),
-                    "asked": r.time,
-                    "status": "skipped" if r.skipped else "answered",
-                }
-                query_id = insert(c, "queries", question)
-                answer = {
-                    "query_id": query_id,
-                    "first_id": r.first_id,
-                    "second_id": r.second_id,
-                    "answer": r.answer,
-                    "rater": r.rater,
-                    "time": r.time,
-                }
-                insert(c, "comparisons", answer)
-                added += 1
-        return added
-
     # ------------------------------------------------------------------ answers from elsewhere
-    def record_answers(self, answers: Sequence[Rating], *, origins: Sequence[str] | None = None) -> int:
+    def _record_comparison(self, c: sqlite3.Connection, r: Comparison, origin: str, dimension: int) -> int:
+        """Record one comparison of :meth:`record_answers` in its transaction; 1 if it was new, else 0."""
+        for name, rid, outcome in (
+            ("first_outcome", r.first_id, r.first_outcome),
+            ("second_outcome", r.second_id, r.second_outcome),
+        ):
+            if len(outcome) != dimension:
+                raise ValueError(
+                    f"{origin}, field {name!r}: {len(outcome)} features, but the outcomes in {self.path} "
+                    f"have {dimension}; nothing was changed"
+                )
+            old = c.execute("SELECT outcome FROM rollouts WHERE rollout_id = ?", (rid,)).fetchone()
+            if old is None:
+                row = {"rollout_id": rid, "iteration": r.iteration, "outcome": json.dumps(list(outcome))}
+                insert(c, "rollouts", row)
+            elif tuple(json.loads(old[0])) != tuple(float(v) for v in outcome):
+                raise ValueError(
+                    f"{origin}, field {name!r}: rollout {rid} has another outcome in the store "
+                    f"{self.path}; nothing was changed"
+                )
+        q = c.execute(
+            "SELECT q.query_id, q.status, c.answer FROM queries q LEFT JOIN comparisons c"
+            " ON c.query_id = q.query_id WHERE q.iteration = ? AND q.rollout_id = ? AND q.second_rollout_id = ?",
+            (r.iteration, r.first_id, r.second_id),
+        ).fetchone()
+        if q is not None:
+            same = q["status"] != "open" and ((q["answer"] is None and r.skipped) or q["answer"] == r.answer)
+            if not same:
+                stored = "open" if q["status"] == "open" else _none_to_nan(q["answer"])
+                raise ValueError(
+                    f"{origin}, field 'answer': rollouts {r.first_id} and {r.second_id} (iteration "
+                    f"{r.iteration}) are compared {r.answer} here but {stored} in the store {self.path}; "
+                    "nothing was changed"
+                )
+            return 0
+        question = {
+            "rollout_id": r.first_id,
+            "second_rollout_id": r.second_id,
+            "iteration": r.iteration,
+            "kind": r.kind,
+            "acquisition_value": _nan_to_none(r.acquisition_value),
+            "ratio": _nan_to_none(r.ratio),
+            "asked": r.time,
+            "status": "skipped" if r.skipped else "answered",
+        }
+        query_id = insert(c, "queries", question)
+        answer = {
+            "query_id": query_id,
+            "first_id": r.first_id,
+            "second_id": r.second_id,
+            "answer": r.answer,
+            "rater": r.rater,
+            "time": r.time,
+        }
+        insert(c, "comparisons", answer)
+        return 1
+
+    def record_answers(self, answers: Sequence[Rating | Comparison], *, origins: Sequence[str] | None = None) -> int:
         """Record answers given elsewhere (another store's export) with their rollouts' outcomes.
 
-        All or none, in one transaction. Each answer must pass :meth:`Rating.validate`,
+        Ratings and comparisons alike, all or none, in one transaction. A comparison must pass
+        :meth:`Comparison.validate` with outcomes of the store's dimension (agreeing with the
+        rollouts already there), and the same question (iteration and pair) answered in the
+        store the same answer (it is then not added again). Each rating must pass :meth:`Rating.validate`,
         lie on the store's rating scale (meta ``scale``, when it has one) and have an outcome
         of the store's dimension (that of its rollouts, or of the first answer). A rollout
         already in the store must have the same outcome, and an answer already there the same
@@ -1096,6 +1071,10 @@ class RatingStore:
             first = c.execute("SELECT outcome FROM rollouts LIMIT 1").fetchone()
             dimension = len(json.loads(first[0])) if first is not None else None
             for r, origin in zip(answers, origins, strict=True):
+                if isinstance(r, Comparison):
+                    dimension = len(r.first_outcome) if dimension is None else dimension
+                    added += self._record_comparison(c, r, origin, dimension)
+                    continue
                 if scale is not None and not math.isnan(r.value) and not scale[0] <= r.value <= scale[1]:
                     raise ValueError(
                         f"{origin}, field 'value': {r.value!r} lies outside the store's rating scale "

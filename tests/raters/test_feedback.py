@@ -60,3 +60,71 @@ def test_validate_names_the_first_bad_field(changes, field):
     rating(value=math.nan, acquisition_value=math.nan, ratio=math.nan).validate()  # skipped, not nominated
     with pytest.raises(ValueError, match=f"field '{field}': must be"):
         rating(**changes).validate()
+
+
+def comparison(**changes):
+    from rewardgp.raters import Comparison
+
+    base = Comparison(
+        query_id=5,
+        first_id=7,
+        second_id=9,
+        iteration=2,
+        kind="query",
+        answer=1.0,
+        rater="web",
+        time=1.7e9,
+        first_outcome=(0.25, -1.0),
+        second_outcome=(0.5, 0.0),
+        acquisition_value=0.5,
+        ratio=2.0,
+    )
+    return dataclasses.replace(base, **changes)
+
+
+def test_a_question_is_a_comparison_when_it_names_a_second_rollout():
+    from rewardgp.raters import ABOUT_EQUAL, FIRST_BETTER, SECOND_BETTER
+
+    assert (FIRST_BETTER, SECOND_BETTER, ABOUT_EQUAL) == (1.0, -1.0, 0.0)
+    assert not Query(1, 2, 0, "query", 1).is_comparison
+    assert Query(1, 2, 0, "query", 1, second_rollout_id=3).is_comparison
+
+
+def test_a_comparison_is_plain_in_a_checkpoint_and_comes_back_equal():
+    from rewardgp.raters import Comparison
+
+    for c in (comparison(), comparison(query_id=None, time=math.nan, answer=math.nan), comparison(answer=0.0)):
+        state = c.state_dict()
+        check_plain(state, what="a comparison")
+        assert state["second_outcome"] == [0.5, 0.0] and type(state["first_outcome"]) is list
+        again = Comparison.from_state_dict(state)
+        assert repr(again) == repr(c) and type(again.second_outcome) is tuple
+    comparison().validate()
+    comparison(answer=-1, query_id=0).validate()  # an int code is a code
+    assert comparison(answer=math.nan).skipped and not comparison().skipped
+
+
+@pytest.mark.parametrize(
+    "changes, match",
+    [
+        ({"first_id": -1}, "field 'first_id'"),
+        ({"second_id": 7}, "field 'second_id': must differ"),
+        ({"second_id": True}, "field 'second_id'"),
+        ({"iteration": 1.0}, "field 'iteration'"),
+        ({"kind": "guess"}, "field 'kind'"),
+        ({"answer": 0.5}, "field 'answer'"),
+        ({"answer": 2.0}, "field 'answer'"),
+        ({"answer": math.inf}, "field 'answer'"),
+        ({"answer": True}, "field 'answer'"),
+        ({"answer": "1"}, "field 'answer'"),
+        ({"rater": ""}, "field 'rater'"),
+        ({"time": math.nan}, "field 'time'"),
+        ({"first_outcome": ()}, "field 'first_outcome'"),
+        ({"second_outcome": (0.5, math.nan)}, "field 'second_outcome'"),
+        ({"second_outcome": (0.5,)}, "field 'second_outcome': must have as many"),
+        ({"ratio": math.inf}, "field 'ratio'"),
+    ],
+)
+def test_a_bad_comparison_is_refused_naming_the_field(changes, match):
+    with pytest.raises(ValueError, match=match):
+        comparison(**changes).validate()
