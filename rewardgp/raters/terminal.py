@@ -6,6 +6,10 @@ Each question shows which it is (and how many the learner expects to ask), the r
 outcome features and, for a task that renders (the via-point arm), the path of an animated
 GIF of the movement to open in an image viewer. An answer that is not a number on the scale
 is refused with the reason and asked again; ``s`` skips the rollout.
+
+A comparison question shows both rollouts the same way, the first as "left" and the second
+as "right", and takes ``1`` (left better), ``2`` (right better), ``=`` (about equal) or ``s``
+(skip); anything else is refused and asked again.
 """
 
 from __future__ import annotations
@@ -17,7 +21,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, TextIO
 
-from rewardgp.raters.feedback import Query
+from rewardgp.raters.feedback import ABOUT_EQUAL, FIRST_BETTER, SECOND_BETTER, Query
 from rewardgp.raters.human import (
     HumanRater,
     RaterClosed,
@@ -32,6 +36,15 @@ if TYPE_CHECKING:
     from rewardgp.raters.store import RatingStore
 
 SKIP_WORDS = ("s", "skip")
+#: The keys of a comparison's answers (and the words that mean the same).
+COMPARISON_KEYS = {
+    "1": FIRST_BETTER,
+    "left": FIRST_BETTER,
+    "2": SECOND_BETTER,
+    "right": SECOND_BETTER,
+    "=": ABOUT_EQUAL,
+    "equal": ABOUT_EQUAL,
+}
 
 
 class TerminalRater(HumanRater):
@@ -76,31 +89,37 @@ class TerminalRater(HumanRater):
         out = self.output if self.output is not None else sys.stdout
         print(text, file=out, flush=True)
 
-    def ask(self, rollout: Rollouts, query: Query, *, store: RatingStore | None = None) -> float:
-        """Print the question, read answers until one is valid; ``nan`` when skipped."""
-        self._print()
-        self._print(f"{query.progress().capitalize()}: rollout {query.rollout_id}, iteration {query.iteration}")
+    def _show(self, rollout: Rollouts, rollout_id: int, store: RatingStore | None, *, indent: str = "  ") -> None:
         for name, value in outcome_lines(rollout, self.outcome_names):
-            self._print(f"  {name:>12} = {value}")
+            self._print(f"{indent}{name:>12} = {value}")
         if self.render is not None:
             render_animation(
                 self.render,
                 rollout,
-                rollout_id=query.rollout_id,
+                rollout_id=rollout_id,
                 render_dir=self.render_dir,
                 store=store,
                 every=self.frames_every,
             )
-            self._print(f"  animation: {self.render_dir / f'rollout_{query.rollout_id}.gif'}")
+            self._print(f"{indent}animation: {self.render_dir / f'rollout_{rollout_id}.gif'}")
+
+    def _read(self, prompt: str) -> str:
+        try:
+            return self.read_line(prompt)
+        except EOFError as err:
+            raise RaterClosed(
+                "no more input at the terminal: the run stops here; every answer so far is in the store "
+                "(resume the run with resume=true)"
+            ) from err
+
+    def ask(self, rollout: Rollouts, query: Query, *, store: RatingStore | None = None) -> float:
+        """Print the question, read answers until one is valid; ``nan`` when skipped."""
+        self._print()
+        self._print(f"{query.progress().capitalize()}: rollout {query.rollout_id}, iteration {query.iteration}")
+        self._show(rollout, query.rollout_id, store)
         prompt = f"Rating {self.scale.describe()} (s to skip): "
         while True:
-            try:
-                text = self.read_line(prompt)
-            except EOFError as err:
-                raise RaterClosed(
-                    "no more input at the terminal: the run stops here; every rating so far is in the store "
-                    "(resume the run with resume=true)"
-                ) from err
+            text = self._read(prompt)
             if text.strip().lower() in SKIP_WORDS:
                 self._print("  skipped")
                 return math.nan
@@ -110,3 +129,35 @@ class TerminalRater(HumanRater):
                 self._print(f"  {err}; please answer again (or s to skip)")
                 continue
             return value
+
+    def ask_comparison(
+        self, first: Rollouts, second: Rollouts, query: Query, *, store: RatingStore | None = None
+    ) -> float:
+        """Print both rollouts (left, right), read answers until one is a key of :data:`COMPARISON_KEYS` or a skip.
+
+        Returns:
+            1 (left better), -1 (right better), 0 (about equal) or ``nan`` (skipped).
+        """
+        self._print()
+        self._print(
+            f"{query.progress().capitalize()}: which is better? rollout {query.rollout_id} (left) or "
+            f"rollout {query.second_rollout_id} (right), iteration {query.iteration}"
+        )
+        for side, rollout, rollout_id in (
+            ("left", first, query.rollout_id),
+            ("right", second, query.second_rollout_id),
+        ):
+            self._print(f"  {side}: rollout {rollout_id}")
+            self._show(rollout, rollout_id, store, indent="    ")
+        prompt = "1 left better, 2 right better, = about equal (s to skip): "
+        while True:
+            text = self._read(prompt).strip().lower()
+            if text in SKIP_WORDS:
+                self._print("  skipped")
+                return math.nan
+            if text in COMPARISON_KEYS:
+                return COMPARISON_KEYS[text]
+            shown = text if len(text) <= 20 else text[:17] + "..."
+            self._print(
+                f"  answer 1 (left better), 2 (right better) or = (about equal); got {shown!r}; please answer again"
+            )

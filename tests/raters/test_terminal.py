@@ -153,3 +153,45 @@ def test_the_trainer_asks_at_a_real_terminal(tmp_path):
     with RatingStore(tmp_path / "ratings.sqlite") as store:
         assert [r.value for r in store.ratings()] == [7.0, 3.0]
         assert all(store.rendering(r.rollout_id)[0].exists() for r in store.ratings())
+
+
+def test_a_comparison_at_the_terminal_shows_both_and_reasks_until_a_key(tmp_path):
+    from rewardgp.raters.asker import ask_comparisons
+
+    calls = []
+
+    def render(rollouts, index, *, every):
+        calls.append(float(rollouts.outcomes[index, 0]))
+        return np.full((2, 4, 6, 3), 100, dtype=np.uint8)
+
+    left, right = one_rollout(), one_rollout()
+    right = Rollouts(right.contexts, right.parameters, right.outcomes * 2)
+    pair = Rollouts.cat([left, right])
+    with RatingStore(tmp_path / "r.sqlite") as store:
+        store.record_rollouts(pair, rollout_ids=[4, 7], iteration=0)
+        read_line, prompts = scripted(["3", "left or right", "7", " = ", "2", "S", "LEFT"])
+        out = io.StringIO()
+        rater = TerminalRater(
+            outcome_names=("a", "b", "c"),
+            render=render,
+            render_dir=tmp_path / "renders",
+            read_line=read_line,
+            output=out,
+        )
+        got = ask_comparisons(
+            store, rater, pair[[0, 1]], pair[[1, 0]], first_ids=[4, 7], second_ids=[7, 4], iteration=0, kind="query"
+        )
+        assert [c.answer for c in got] == [0.0, -1.0]  # "3", the phrase and "7" refused, then "=", then "2"
+        assert prompts == ["1 left better, 2 right better, = about equal (s to skip): "] * 5
+        text = out.getvalue()
+        assert text.count("please answer again") == 3 and "got '3'" in text
+        assert "rollout 4 (left) or rollout 7 (right)" in text and "rollout 7 (left) or rollout 4 (right)" in text
+        assert "a = 0.25" in text and "a = 0.5" in text  # both rollouts' features
+        for rid in (4, 7):
+            assert f"animation: {tmp_path / 'renders' / f'rollout_{rid}.gif'}" in text
+        assert calls == [0.25, 0.5]  # each rendered once, then read back from the store
+        assert [c.answer for c in store.comparisons()] == [0.0, -1.0] and store.comparisons()[0].rater == "terminal"
+    # alone (no store): a skip, a word, then the end of input
+    assert math.isnan(rater.compare(left, right).item()) and rater.compare(left, right).tolist() == [1.0]
+    with pytest.raises(RaterClosed, match="every answer so far is in the store"):
+        rater.compare(left, right)
