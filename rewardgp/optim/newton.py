@@ -35,6 +35,7 @@ def newton(
     max_iter: int = 100,
     tolerance_grad: float = 1e-9,
     max_step: float | None = None,
+    regularisation: float = 0.0,
 ) -> OptimizeResult:
     """Minimise ``b`` independent convex functions of ``d`` variables by damped Newton.
 
@@ -55,6 +56,10 @@ def newton(
         max_step: The largest change of any coordinate in a step that the line search
             rejected (the step is scaled down to it before it is halved), for problems whose
             curvature can vanish (a huge step); ``None`` for no limit.
+        regularisation: ``c`` of the regularised Newton step ``(H + c |g|_inf I) s = -g``
+            (Li, Fukushima, Qi and Yamashita 2004; Ueda and Yamashita 2010): the damping
+            vanishes with the gradient, so the convergence stays quadratic, and far from the
+            minimum, where ``H`` may be nearly singular, it bounds the step by about ``1 / c``.
 
     Returns:
         An :class:`OptimizeResult` whose ``params["x"]`` is the ``b x d`` solution and whose
@@ -66,6 +71,8 @@ def newton(
         raise ValueError(f"max_iter must be >= 0; got {max_iter}")
     if max_step is not None and not max_step > 0:
         raise ValueError(f"max_step must be > 0 or None; got {max_step}")
+    if not regularisation >= 0:
+        raise ValueError(f"regularisation must be >= 0; got {regularisation}")
     rounding = 16 * torch.finfo(x0.dtype).eps
     with torch.no_grad():
         x = x0.detach()
@@ -77,9 +84,10 @@ def newton(
         slack = rounding * f.abs().clamp_min(1.0)  # value changes below this are rounding
         flat = rounding * slack
         while True:
-            newton_step = _solve(h, g)  # the step is minus this
+            g_rows = g.abs().amax(-1)
+            gmax = float(g_rows.max())
+            newton_step = _solve(h, g, regularisation * g_rows if regularisation else None)  # the step is minus this
             decrement = (g * newton_step).sum(-1)  # g^T H^{-1} g
-            gmax = float(g.abs().max())
             if gmax <= tolerance_grad:
                 reason, converged = f"gradient below tolerance ({gmax:.2e} <= {tolerance_grad:.0e})", True
                 break
@@ -118,10 +126,13 @@ def newton(
     return _result(x, f, values, iterations, converged, reason)
 
 
-def _solve(h: Tensor, g: Tensor) -> Tensor:
-    """``H^{-1} g``, damped where ``H`` is singular."""
+def _solve(h: Tensor, g: Tensor, damping: Tensor | None) -> Tensor:
+    """``(H + damping I)^{-1} g`` (``damping``: ``b`` or ``None``), damped further where singular."""
     if h.shape[-1] == 1:  # one variable: a division (zero curvature: a huge step, see max_step)
-        return g / h[..., 0].clamp_min(torch.finfo(h.dtype).tiny ** 0.5)
+        curvature = h[..., 0] if damping is None else h[..., 0] + damping.unsqueeze(-1)
+        return g / curvature.clamp_min(torch.finfo(h.dtype).tiny ** 0.5)
+    if damping is not None:
+        h = h + torch.diag_embed(damping.unsqueeze(-1).expand_as(g))
     solution, info = torch.linalg.solve_ex(h, g)
     if bool(info.any()):
         eye = torch.eye(h.shape[-1], dtype=h.dtype, device=h.device)

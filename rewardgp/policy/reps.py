@@ -25,6 +25,7 @@ from rewardgp._checks import as_tensor, check_finite
 from rewardgp.optim import OptimizeResult, newton
 from rewardgp.policy.gaussian import LinearGaussianPolicy
 
+_REGULARISATION = 0.3  # of the Newton step; fewest iterations over a grid of problems and epsilons
 _MAX_STEP = 50.0  # of a Newton step in log eta or in a standardised alpha (a vanishing curvature)
 
 
@@ -249,7 +250,16 @@ class _StandardDual:
         else:
             q = torch.exp(self.log_q)
             variance = (q * (residual - residual @ q.unsqueeze(-1)) ** 2).sum(-1, keepdim=True)
-        y = torch.log((variance / (2 * self.epsilon)).sqrt().clamp_min(1e-3))
+        # KL(beta = 1/eta) ~ k2 beta^2 / 2 + k3 beta^3 / 3 (cumulants of A under q): one Newton
+        # step for the cubic from the quadratic's root, kept within a factor 2 of it.
+        beta = (2 * self.epsilon / variance.clamp_min(1e-12)).sqrt()
+        if self.log_q is None:
+            third = (residual - residual.mean(-1, keepdim=True)).pow(3).mean(-1, keepdim=True)
+        else:
+            third = (q * (residual - residual @ q.unsqueeze(-1)) ** 3).sum(-1, keepdim=True)
+        correction = third * beta / (3 * (variance + third * beta).clamp_min(1e-12))
+        beta = beta * (1 - correction).clamp(0.5, 2.0)
+        y = -torch.log(beta.clamp(max=1e3))
         return y if alpha is None else torch.cat([y, alpha], -1)
 
     def eta(self, x: Tensor) -> Tensor:
@@ -286,7 +296,13 @@ def _solve(
     with torch.no_grad():
         problem = _StandardDual(rewards.detach(), features, log_q, epsilon)
         tolerance = max(1e-9, 100 * torch.finfo(rewards.dtype).eps)
-        result = newton(problem.derivatives, problem.start(), tolerance_grad=tolerance, max_step=_MAX_STEP)
+        result = newton(
+            problem.derivatives,
+            problem.start(),
+            tolerance_grad=tolerance,
+            max_step=_MAX_STEP,
+            regularisation=_REGULARISATION,
+        )
     return problem, result.params["x"], result
 
 

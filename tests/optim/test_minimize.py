@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from rewardgp.optim import Interval, Positive, Unconstrained, minimize
+from rewardgp.optim import Interval, Positive, Unconstrained, minimize, newton
 
 
 def rosenbrock(x: torch.Tensor) -> torch.Tensor:
@@ -134,3 +134,87 @@ def test_works_inside_no_grad():
     with torch.no_grad():
         result = minimize(lambda p: ((p["x"] - 3) ** 2).sum(), {"x": torch.zeros(2, dtype=torch.float64)})
     assert torch.allclose(result.params["x"], torch.full((2,), 3.0, dtype=torch.float64))
+
+
+def test_newton_solves_a_batch_of_quadratics_in_one_step(generator):
+    a = torch.randn(4, 3, 3, generator=generator, dtype=torch.float64)
+    h = a @ a.mT + torch.eye(3, dtype=torch.float64)
+    target = torch.randn(4, 3, generator=generator, dtype=torch.float64)
+
+    def derivatives(x):
+        d = (x - target).unsqueeze(-1)
+        return 0.5 * (d.mT @ h @ d)[:, 0, 0], (h @ d).squeeze(-1), h
+
+    result = newton(derivatives, torch.zeros(4, 3, dtype=torch.float64))
+    assert result.converged, result.reason
+    assert result.iterations == 1
+    assert torch.allclose(result.params["x"], target, atol=1e-12)
+
+
+def logsumexp_problem(generator, b=3, n=8, d=2):
+    """Convex: f(x) = log sum_i exp(a_i^T x) + |x|^2 / 2, with its closed-form derivatives."""
+    a = torch.randn(b, n, d, generator=generator, dtype=torch.float64)
+
+    def f(x):
+        return torch.logsumexp((a @ x.unsqueeze(-1)).squeeze(-1), -1) + 0.5 * (x**2).sum(-1)
+
+    def derivatives(x):
+        p = torch.softmax((a @ x.unsqueeze(-1)).squeeze(-1), -1)
+        mean = (p.unsqueeze(-1) * a).sum(1)
+        centred = a - mean.unsqueeze(1)
+        hessian = centred.mT @ (p.unsqueeze(-1) * centred) + torch.eye(d, dtype=torch.float64)
+        return f(x), mean + x, hessian
+
+    return f, derivatives
+
+
+def test_newton_batch_matches_lbfgs_one_problem_at_a_time(generator):
+    f, derivatives = logsumexp_problem(generator)
+    x0 = torch.full((3, 2), 3.0, dtype=torch.float64)
+    together = newton(derivatives, x0, tolerance_grad=1e-12)
+    assert together.converged, together.reason
+    for j in range(3):
+        alone = minimize(lambda p, j=j: f(p["x"].expand(3, 2))[j], {"x": x0[j]}, tolerance_grad=1e-12)
+        assert torch.allclose(together.params["x"][j], alone.params["x"], atol=1e-8)
+    assert together.value == pytest.approx(float(f(together.params["x"]).sum()), abs=1e-12)
+
+
+def test_newton_line_search_and_regularisation_tame_a_vanishing_curvature():
+    # f = sqrt(1 + x^2): the full Newton step from x is -x^3 away, so pure steps diverge.
+    def derivatives(x):
+        s = torch.sqrt(1 + x**2)
+        return s[:, 0], x / s, (s**-3).unsqueeze(-1)
+
+    x0 = torch.tensor([[3.0], [-10.0]], dtype=torch.float64)
+    for options in ({}, {"regularisation": 1.0}, {"max_step": 1.0}):
+        result = newton(derivatives, x0, **options)
+        assert result.converged, (options, result.reason)
+        assert float(result.params["x"].abs().max()) < 1e-9
+
+
+def test_newton_flat_direction_and_float32():
+    # (x0 - 1)^2 with x1 free: H is singular; x1 is left where it was.
+    def derivatives(x):
+        g = torch.stack([2 * (x[:, 0] - 1), torch.zeros_like(x[:, 0])], -1)
+        h = torch.zeros(x.shape[0], 2, 2, dtype=x.dtype)
+        h[:, 0, 0] = 2
+        return (x[:, 0] - 1) ** 2, g, h
+
+    result = newton(derivatives, torch.tensor([[5.0, 2.0]], dtype=torch.float64))
+    assert result.converged and torch.allclose(result.params["x"], torch.tensor([[1.0, 2.0]], dtype=torch.float64))
+    single = newton(derivatives, torch.tensor([[5.0, 2.0]]), tolerance_grad=0.0)  # stops at rounding
+    assert single.converged and single.params["x"].dtype == torch.float32
+
+
+def test_newton_bad_input_is_refused():
+    def derivatives(x):
+        return (x**2).sum(-1), 2 * x, 2 * torch.eye(x.shape[-1]).expand(x.shape[0], -1, -1)
+
+    with pytest.raises(ValueError, match="x0 must be a floating-point b x d tensor"):
+        newton(derivatives, torch.zeros(3))
+    with pytest.raises(ValueError, match="max_step must be > 0"):
+        newton(derivatives, torch.zeros(1, 2), max_step=0.0)
+    with pytest.raises(ValueError, match="regularisation must be >= 0"):
+        newton(derivatives, torch.zeros(1, 2), regularisation=-1.0)
+    result = newton(lambda x: (x.sum(-1) * math.inf, x, derivatives(x)[2]), torch.ones(1, 2))
+    assert not result.converged and "non-finite" in result.reason

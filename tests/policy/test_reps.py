@@ -3,15 +3,23 @@ import math
 import pytest
 import torch
 
+from rewardgp.optim import Positive, minimize
 from rewardgp.policy.gaussian import LinearGaussianPolicy
-from rewardgp.policy.reps import EpisodicREPS, dual, mixture_log_importance, reps_weights, reps_weights_batch
+from rewardgp.policy.reps import (
+    EpisodicREPS,
+    dual,
+    dual_derivatives,
+    mixture_log_importance,
+    reps_weights,
+    reps_weights_batch,
+)
 
 D64 = torch.float64
 
 
 def batch(g, n=30, k=3):
     phi = torch.cat([torch.ones(n, 1, dtype=D64), torch.rand(n, k - 1, generator=g, dtype=D64)], 1)
-    rewards = -5 * torch.rand(n, generator=g, dtype=D64) ** 2 + phi[:, 1]
+    rewards = -5 * torch.rand(n, generator=g, dtype=D64) ** 2 + phi[:, min(1, k - 1)]
     return phi, rewards
 
 
@@ -138,3 +146,81 @@ def test_batched_duals_equal_one_at_a_time(generator):
     for j in range(4):
         alone = reps_weights(rewards[j], phi, epsilon=0.3).weights
         assert torch.allclose(together[j], alone, atol=1e-7)
+
+
+def test_closed_form_derivatives_equal_autograd(generator):
+    phi, rewards = batch(generator, n=12)
+    log_q = torch.log(torch.rand(12, generator=generator, dtype=D64))
+    log_q = log_q - torch.logsumexp(log_q, 0)
+    x = torch.cat([torch.tensor([0.7], dtype=D64), torch.randn(3, generator=generator, dtype=D64)])
+
+    def g(x):
+        return dual(x[0], x[1:], rewards, phi, log_q, 0.3)
+
+    value, gradient, hessian = dual_derivatives(x[:1], x[1:].unsqueeze(0), rewards.unsqueeze(0), phi, log_q, 0.3)
+    assert float(value[0]) == pytest.approx(float(g(x)), abs=1e-12)
+    assert torch.allclose(gradient[0], torch.autograd.functional.jacobian(g, x), atol=1e-10)
+    assert torch.allclose(hessian[0], torch.autograd.functional.hessian(g, x), atol=1e-9)
+    assert float(torch.linalg.eigvalsh(hessian[0]).min()) > -1e-12  # convex
+
+
+@pytest.mark.parametrize("k", [1, 3])
+def test_newton_solution_equals_the_autograd_lbfgs_one(generator, k):
+    # An independent path to the same optimum: the shared L-BFGS on dual() by autograd.
+    phi, rewards = batch(generator, n=40, k=k)
+    log_q = torch.log(torch.rand(40, generator=generator, dtype=D64))
+    log_q = log_q - torch.logsumexp(log_q, 0)
+    r = (rewards - rewards.mean()) / rewards.std()
+    init = {"eta": torch.ones((), dtype=D64), "alpha": torch.zeros(k, dtype=D64)}
+    ref = minimize(
+        lambda p: dual(p["eta"], p["alpha"], r, phi, log_q, 0.4), init, constraints={"eta": Positive(lower=1e-8)}
+    )
+    log_p = log_q + (r - phi @ ref.params["alpha"]) / ref.params["eta"]
+    want = torch.softmax(log_p, 0)
+    solved = reps_weights(rewards, phi, epsilon=0.4, log_importance=log_q + 1.7)  # unnormalised is fine
+    assert torch.allclose(solved.weights, want, atol=1e-7)
+    assert solved.eta == pytest.approx(float(ref.params["eta"]) * float(rewards.std()), rel=1e-6)
+    assert solved.dual.converged and solved.dual.iterations <= 10
+
+
+def test_greedy_epsilon_puts_the_weight_on_the_best_sample(generator):
+    # Above log n no distribution over the samples is that far from q: the update is greedy.
+    n = 20
+    rewards = torch.randn(n, generator=generator, dtype=D64)
+    solved = reps_weights(rewards, torch.ones(n, 1, dtype=D64), epsilon=math.log(n) + 0.5)
+    assert int(solved.weights.argmax()) == int(rewards.argmax())
+    assert float(solved.weights.max()) > 1 - 1e-6
+    assert solved.kl <= math.log(n) + 1e-9
+
+
+def test_equal_rewards_keep_the_weights_uniform():
+    solved = reps_weights(torch.full((10,), 3.0, dtype=D64), torch.ones(10, 1, dtype=D64), epsilon=0.5)
+    assert torch.allclose(solved.weights, torch.full((10,), 0.1, dtype=D64), atol=1e-12)
+
+
+def test_float32_solves_to_its_precision(generator):
+    phi, rewards = batch(generator)
+    solved = reps_weights(rewards.float(), phi.float(), epsilon=0.5)
+    assert solved.weights.dtype == torch.float32
+    assert solved.dual.converged, solved.dual.reason
+    assert torch.allclose(solved.weights.double(), reps_weights(rewards, phi, epsilon=0.5).weights, atol=1e-5)
+
+
+def test_features_up_to_a_constant_and_duplicates_give_the_same_weights(generator):
+    phi, rewards = batch(generator, n=30, k=3)
+    want = reps_weights(rewards, phi, epsilon=0.5).weights
+    without_constant = reps_weights(rewards, phi[:, 1:], epsilon=0.5)
+    shifted = torch.cat([2 * phi[:, :1], 5 + 3 * phi[:, 1:]], 1)  # another constant, rescaled features
+    duplicated = torch.cat([phi, phi[:, 1:2]], 1)  # a flat direction besides the constant's
+    for features in (phi[:, 1:], shifted, duplicated):
+        assert torch.allclose(reps_weights(rewards, features, epsilon=0.5).weights, want, atol=1e-7)
+    # alpha reproduces the weights on the features it is given (its constant part is arbitrary).
+    advantage = rewards - phi[:, 1:] @ without_constant.alpha
+    assert torch.allclose(torch.softmax(advantage / without_constant.eta, 0), want, atol=1e-8)
+
+
+def test_bad_features_are_refused(generator):
+    phi, rewards = batch(generator)
+    phi[3, 1] = math.inf
+    with pytest.raises(ValueError, match="features must be finite"):
+        reps_weights(rewards, phi, epsilon=0.5)
