@@ -71,11 +71,13 @@ class MaxEntResult:
         return linear_reward(self.weights, features)
 
 
-#: The default ``l2`` of :func:`maxent_irl`: a standard normal prior on the weights (features of
-#: order one). Without it the likelihood of a few demonstrations leaves directions free that
-#: L-BFGS follows to its iteration budget; the measurements that set it are in the README
-#: ("Inverse RL: run times") and ``benchmarks/results/irl_evd_*.txt``.
-DEFAULT_L2 = 1.0
+#: The default ``l2`` of :func:`maxent_irl`: a ``N(0, I / 0.3)`` prior on the weights (standard
+#: deviation 1.8 for features of order one). Without it the likelihood of a few demonstrations
+#: leaves directions free that L-BFGS follows to its iteration budget. Of 0.1, 0.3, 1 and 3, 0.3
+#: lowered the EVD against ``l2 = 0`` at every number of demonstrations on objectworld and
+#: highway; 1 and 3 overshrink highway's weights at 2-4 demonstrations (README, "Inverse RL:
+#: run times"; ``benchmarks/results/irl_evd_*.txt``).
+DEFAULT_L2 = 0.3
 
 #: The default stop on the objective's change, in nats per demonstrated step (see
 #: :func:`stopping_tolerances`).

@@ -24,7 +24,7 @@ def test_maxent_recovers_a_linear_reward_and_its_gradient_vanishes(generator):
     evd = float(expected_value_difference(mdp, true, result.reward))
     baseline = float(expected_value_difference(mdp, true, torch.zeros(30, dtype=torch.float64)))
     assert evd < 0.1 * baseline
-    # At the optimum of the penalised likelihood F^T (mu_s - D) = l2 w (DEFAULT_L2, a N(0, I) prior).
+    # At the optimum of the penalised likelihood F^T (mu_s - D) = l2 w (DEFAULT_L2, a Gaussian prior).
     tight = maxent_irl(mdp, features, demos, tolerance_change=1e-12, tolerance=1e-12)
     policy = soft_value_iteration(mdp, tight.reward).policy
     d = state_visitation(mdp, policy, initial=demos.start_weights(mdp))
