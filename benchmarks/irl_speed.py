@@ -192,9 +192,9 @@ def extras():
         v = 0.9 * soft_value_iteration_finite(mdp, reward, horizon=horizon).values[0]
         by_action = reward.unsqueeze(0).expand(5, states)
         backup, q, values = _SoftBackup(discounted, by_action), torch.empty(5, states, dtype=torch.float64), torch.empty_like(v)
-        per_state = _SoftBackup(discounted, by_action.contiguous())  # a reward per state-action: a shift per state
+        per_pair = _SoftBackup(discounted, by_action.contiguous())  # a reward per state-action, through Q
         old = lambda: torch.logsumexp(torch.add(reward[:, None], discounted.expected(v), alpha=0.9), -1)
-        for name, fn in (("sweep", lambda: backup(v, q, values)), ("sweep_per_state", lambda: per_state(v, q, values)),
+        for name, fn in (("sweep", lambda: backup(v, q, values)), ("sweep_per_pair", lambda: per_pair(v, q, values)),
                          ("sweep_expression", old), ("product", lambda: discounted.expected_by_action(v, out=q))):
             out[name] = timed(fn, 5)  # warm-up
             out[name] = timed(fn, 60)
@@ -390,7 +390,7 @@ def main() -> None:
     )
     header = (
         f"{'states':>7} {'MB moved':>8} {'sweep us':>9} {'cpu us':>7} {'GB/s':>6} {'of bw':>6} {'product cpu':>11} "
-        f"{'per-state shift cpu':>18} {'old expression cpu':>17} {'useful MB':>9}"
+        f"{'S x A reward cpu':>18} {'old expression cpu':>17} {'useful MB':>9}"
     )
     say(header)
     say("-" * len(header))
@@ -403,14 +403,14 @@ def main() -> None:
         say(
             f"{states:>7} {moved / 1e6:>8.2f} {sweep * 1e6:>9.0f} {sweep_cpu * 1e6:>7.0f} {rate:>6.2f} "
             f"{rate / out_of_cache:>6.0%} {median(extra['product']['cpu']) * 1e6:>11.0f} "
-            f"{median(extra['sweep_per_state']['cpu']) * 1e6:>18.0f} "
+            f"{median(extra['sweep_per_pair']['cpu']) * 1e6:>18.0f} "
             f"{median(extra['sweep_expression']['cpu']) * 1e6:>17.0f} {useful / 1e6:>9.2f}"
         )
     say(
         "MB moved: the forward CSR matrix as stored (rows padded to one length) plus Q written and read; GB/s and "
         "share: MB moved over the sweep's process CPU time; useful MB: the same without the padding; the last "
-        "three columns in us of process CPU time; product: the CSR product alone, into Q; per-state shift: the sweep for a "
-        "reward per state-action; old expression: logsumexp(r + gamma E V) as it was written before issue 16."
+        "three columns in us of process CPU time; product: the CSR product alone, into Q; S x A reward: the sweep for a "
+        "reward per state-action (added to Q); old expression: logsumexp(r + gamma E V) as it was written before issue 16."
     )
     say("")
     say("memory, computed from the arrays (one finite pass, horizon 50, 5 actions, 5 successors, float64):")

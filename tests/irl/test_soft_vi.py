@@ -392,9 +392,9 @@ def test_huge_rewards_converge_to_what_rounding_allows(mdp, generator, recwarn):
 
 @pytest.mark.parametrize("scale", [1.0, 70.0])
 def test_one_reward_sweeps_match_dense_unrolled_recursions_values_and_gradients(generator, scale):
-    # One state reward takes the in-place path with one shift for all states (rewardgp.irl.soft_vi
-    # _SoftBackup); at scale 70 the values spread past what one shift may serve within the horizon,
-    # so the sweeps fall back to a shift per state part of the way. Both must be the plain recursion.
+    # One state reward takes the in-place path, the reward added to the values alone
+    # (rewardgp.irl.soft_vi.backup._SoftBackup); at scale 70 the values reach thousands, and the policy must still be normalised
+    # to a few ulps. Both scales must give the plain recursion.
     mdp = random_mdp(40, 4, branch_factor=5, discount=0.97, generator=generator)
     p = mdp.dense()
     reward = (scale * torch.randn(40, generator=generator, dtype=torch.float64)).requires_grad_()
@@ -420,31 +420,23 @@ def test_one_reward_sweeps_match_dense_unrolled_recursions_values_and_gradients(
     torch.testing.assert_close(torch.autograd.grad(ours, reward)[0], torch.autograd.grad(dense, reward)[0])
 
 
-def test_one_shift_and_a_shift_per_state_give_the_same_solutions(generator, monkeypatch):
-    from rewardgp.irl.soft_vi import backup
-
-    mdp = random_mdp(30, 3, branch_factor=4, discount=0.9, generator=generator)
-    finite = random_mdp(30, 3, branch_factor=4, discount=1.0, generator=generator)
-    reward = 5.0 * torch.randn(30, generator=generator, dtype=torch.float64)
-
-    def solve():
-        a = soft_value_iteration(mdp, reward, tolerance=1e-12)
-        b = soft_value_iteration_finite(finite, reward, horizon=15)
-        return a.values, a.log_policy, b.values, b.log_policy, state_visitation_finite(finite, b, horizon=15)
-
-    one_shift = solve()
-    monkeypatch.setattr(backup, "_SHIFT_RANGE", 0.0)  # every state shifted by its own maximum
-    per_state = solve()
-    for a, b in zip(one_shift, per_state, strict=True):
-        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-11)
-    # float32: one shift serves values spread up to 44, the per-state shift the rest.
-    mdp32 = finite.to(dtype=torch.float32)
-    for factor in (1.0, 20.0):
-        r32 = factor * reward.float()
-        monkeypatch.setattr(backup, "_SHIFT_RANGE", 0.5)
-        fast = soft_value_iteration_finite(mdp32, r32, horizon=15)
-        monkeypatch.setattr(backup, "_SHIFT_RANGE", 0.0)
-        slow = soft_value_iteration_finite(mdp32, r32, horizon=15)
-        torch.testing.assert_close(fast.values, slow.values, rtol=1e-5, atol=1e-5 * factor)
-        torch.testing.assert_close(fast.policy, slow.policy, rtol=1e-4, atol=1e-5)
-        assert (fast.policy.sum(-1) - 1).abs().max() < 1e-5
+def test_a_state_reward_and_the_same_reward_per_state_action_give_the_same_solutions(generator):
+    # A state reward cancels from the policy and is added to the values alone (rewardgp.irl.soft_vi
+    # .backup._SoftBackup); given per state-action it goes through Q. Same solutions, float64 and float32.
+    for dtype, rtol in ((torch.float64, 1e-12), (torch.float32, 1e-5)):
+        mdp = random_mdp(30, 3, branch_factor=4, discount=0.9, generator=generator, dtype=dtype)
+        finite = TabularMDP(mdp.successors, mdp.probabilities, 1.0, mdp.initial)
+        for scale in (1.0, 100.0):
+            reward = scale * torch.randn(30, generator=generator, dtype=dtype)
+            per_pair = reward.unsqueeze(-1).repeat(1, 3)
+            tolerance = 1e-12 if dtype == torch.float64 else 1e-3
+            for r in (reward, per_pair):
+                assert r.dim() == 1 or r.stride(-1) == 1  # the second is not a stride-0 view
+            a, b = (soft_value_iteration(mdp, r, tolerance=tolerance * scale) for r in (reward, per_pair))
+            torch.testing.assert_close(a.values, b.values, rtol=rtol, atol=rtol * scale)
+            torch.testing.assert_close(a.log_policy, b.log_policy, rtol=rtol, atol=rtol * scale)
+            c, d = (soft_value_iteration_finite(finite, r, horizon=15) for r in (reward, per_pair))
+            torch.testing.assert_close(c.values, d.values, rtol=rtol, atol=rtol * scale)
+            torch.testing.assert_close(c.log_policy, d.log_policy, rtol=rtol, atol=rtol * scale)
+            eps = torch.finfo(dtype).eps
+            assert float((c.policy.sum(-1) - 1).abs().max()) <= 8 * eps  # normalised whatever |V|
