@@ -9,7 +9,7 @@ Sections (run one or all):
   rollouts of the same library. Plain GP on raw outcomes, a conv or an MLP extractor without a
   guard, with weight decay, with decay and the leave-one-out checkpoint choice, and pretrained
   on the library (an autoencoder) before the fit.
-- ``loop``: via-point (40 iterations; raw outcomes: the path and the via point, see
+- ``loop``: via-point (40 iterations; raw outcomes: the path, also relative to the via point, see
   :func:`with_context`) and grasp (medium box), seeds 10-14, the default loop (UCB, lambda 1.5):
   the plain GP on hand features (today's default), the plain GP on raw outcomes, the deep
   kernel on raw outcomes trained on ratings only, and with representation learning on the
@@ -76,14 +76,16 @@ def build_task(task: str, outcomes: str) -> Any:
 
 
 def with_context(task: Any) -> Any:
-    """``RawOutcomes(task)`` whose recording also holds the context as channels constant over time.
+    """``RawOutcomes(task)`` whose recording also holds the path in the frame of the context.
 
     The via-point arm's raw recording is its end-effector path alone, but its reward is the
     path's distance from the via point, which is the rollout's context, drawn anew for each
     rollout: no model of the path alone can learn it (the deep kernel closed 0.29 of the gap on
-    seed 10 without it, the plain GP 0.57), and a person rating the movement sees the via point.
-    The grasp's recording is in the hand's frame already, where the object's start pose does
-    not matter.
+    seed 10 without it), and a person rating the movement sees the via point. So the recording
+    is ``(x, y, x - s_x, y - s_y)``: the path, and the path relative to the via point ``s``, as
+    the grasp's recording is in the hand's frame. (The via point itself as two constant
+    channels made every raw model worse than the initial policy on seed 10: half the input was
+    the context, which the policy cannot change, and the models predicted the reward from it.)
     """
     from rewardgp.tasks.base import Rollouts
     from rewardgp.tasks.raw import RawOutcomes
@@ -92,17 +94,17 @@ def with_context(task: Any) -> Any:
         def __init__(self, inner: Any) -> None:
             super().__init__(inner)
             self._path_channels = len(self.channel_names)
-            self.channel_names = (*self.channel_names, *(f"context_{i}" for i in range(inner.context_dim)))
+            self.channel_names = (*self.channel_names, *(f"{n}_rel" for n in self.channel_names))
             self.outcome_dim = self.samples * len(self.channel_names)
 
         def execute(self, contexts: torch.Tensor, parameters: torch.Tensor) -> Rollouts:
             rollouts = super().execute(contexts, parameters)
             path = rollouts.outcomes.reshape(len(contexts), self.samples, self._path_channels)
-            context = contexts.to(path)[:, None, :].expand(-1, self.samples, -1)
+            relative = path - contexts.to(path)[:, None, :]
             return Rollouts(
                 contexts=rollouts.contexts,
                 parameters=rollouts.parameters,
-                outcomes=torch.cat([path, context], dim=-1).flatten(1),
+                outcomes=torch.cat([path, relative], dim=-1).flatten(1),
                 paths=rollouts.paths,
             )
 
