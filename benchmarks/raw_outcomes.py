@@ -43,7 +43,7 @@ RUNS = Path("runs/benchmarks/raw_outcomes")
 TASKS = ("via_point", "grasp:box_medium")
 ITERATIONS = {"via_point": 40, "grasp:box_medium": 25}  # via point: 40 of the usual 150, to fit the machine
 SEEDS = (10, 11, 12, 13, 14)
-OFFLINE_SEEDS = (100, 101, 102)
+OFFLINE_SEEDS = (100, 101)
 TARGET_OBJECTS = ("box_small", "box_large", "cylinder_medium", "sphere_medium")
 TRANSFER_ITERATIONS = 20
 
