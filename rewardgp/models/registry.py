@@ -5,7 +5,9 @@ values (str, int, float, bool, None and lists or dicts of them), so that a confi
 name a model (``model="matern", model_kwargs={"nu": 1.5}``) and a saved model can record how
 it was built without pickling modules. The built-in names are registered next to their
 classes: ``"gp"`` and ``"matern"`` in :mod:`rewardgp.models.gp`, ``"deep_kernel"`` in
-:mod:`rewardgp.models.deep_kernel`. Your own model is registered the same way::
+:mod:`rewardgp.models.deep_kernel`, ``"deep_sequence"`` and ``"deep_sequence_pretrained"``
+(deep kernels over raw recordings, the second also learning from the library's unrated
+outcomes) in :mod:`rewardgp.models.sequence`. Your own model is registered the same way::
 
     @MODELS.register("mine", help="RewardGP with my kernel")
     def mine(outcomes, ratings, *, period: float = 1.0) -> RewardGP:
