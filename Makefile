@@ -15,10 +15,16 @@ PEER := $(VENV)/imitation-test
 PEER_STAMP := $(PEER)/.installed
 PEER_PACKAGES := imitation==1.0.1 seals==0.2.1 stable-baselines3==2.2.1 gymnasium==0.29.1 pandas==2.3.3 \
 	python-dateutil==2.9.0.post0 six==1.17.0 pytz==2026.6 tzdata==2026.6
+# MushroomRL 1.10.2, the peer of the REPS speed benchmark (benchmarks/reps_speed.py), apart in the same
+# way (it pins numpy 1.24 and torch 2.5.1): its REPS takes numpy and scipy from $(VENV), and its package
+# imports cv2 and pygame on the way, so those two come along. Only that benchmark puts it on its path.
+MUSHROOM := $(VENV)/mushroom-test
+MUSHROOM_STAMP := $(MUSHROOM)/.installed
+MUSHROOM_PACKAGES := mushroom-rl==1.10.2 opencv-python-headless==4.11.0.86 pygame==2.6.1
 
 .PHONY: install test lint format demo benchmarks clean
 
-install: $(STAMP) $(PEER_STAMP)
+install: $(STAMP) $(PEER_STAMP) $(MUSHROOM_STAMP)
 
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -31,6 +37,11 @@ $(PEER_STAMP): Makefile | $(STAMP)
 	rm -rf $(PEER)
 	$(PY) -m pip install --quiet --no-deps --target $(PEER) $(PEER_PACKAGES)
 	touch $(PEER_STAMP)
+
+$(MUSHROOM_STAMP): Makefile | $(STAMP)
+	rm -rf $(MUSHROOM)
+	$(PY) -m pip install --quiet --no-deps --target $(MUSHROOM) $(MUSHROOM_PACKAGES)
+	touch $(MUSHROOM_STAMP)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

@@ -207,9 +207,13 @@ def main() -> None:
     ]
     head = (
         f"{'samples':>7} {'ctx':>3} {'mushroom ms':>16} {'rewardgp ms':>16} {'ratio':>11} {'L-BFGS ms':>16} "
-        f"{'scipy ctx ms':>16} {'Newton it':>9} {'w diff':>8}"
+        f"{'scipy ctx ms':>16} {'ratio':>11} {'Newton it':>9} {'w diff':>8}"
     )
-    lines += ["times per call: wall / process (CPU); ratio: rewardgp / mushroom, wall / CPU", head, "-" * len(head)]
+    lines += [
+        "times per call: wall / process (CPU); ratios: rewardgp / mushroom and rewardgp / scipy ctx, wall / CPU",
+        head,
+        "-" * len(head),
+    ]
     rows = []
     for samples, context in PROBLEMS:
         rewards, features = problem(samples, context, seed=samples + 10 * context)
@@ -242,15 +246,16 @@ def main() -> None:
             t = times.get(name)
             return "-" if t is None else f"{t['wall'] * 1e3:.3f} / {t['cpu'] * 1e3:.3f}"
 
-        ratio = "-"
-        if "mushroom" in times:
-            ratio = (
-                f"{times['rewardgp']['wall'] / times['mushroom']['wall']:.2f} / "
-                f"{times['rewardgp']['cpu'] / times['mushroom']['cpu']:.2f}"
-            )
+        def ratio(peer: str, times: dict = times) -> str:
+            if peer not in times:
+                return "-"
+            ours_t, peer_t = times["rewardgp"], times[peer]
+            return f"{ours_t['wall'] / peer_t['wall']:.2f} / {ours_t['cpu'] / peer_t['cpu']:.2f}"
+
         lines.append(
-            f"{samples:>7} {context:>3} {cell('mushroom'):>16} {cell('rewardgp'):>16} {ratio:>11} {cell('lbfgs'):>16} "
-            f"{cell('scipy'):>16} {ours.dual.iterations:>9} {agreement['weights_max_diff']:>8.1e}"
+            f"{samples:>7} {context:>3} {cell('mushroom'):>16} {cell('rewardgp'):>16} {ratio('mushroom'):>11} "
+            f"{cell('lbfgs'):>16} {cell('scipy'):>16} {ratio('scipy'):>11} {ours.dual.iterations:>9} "
+            f"{agreement['weights_max_diff']:>8.1e}"
         )
         rows.append(
             {
