@@ -65,8 +65,18 @@ class Protocol:
 ACTIVE = Protocol(
     name="active",
     markers=frozenset({"acquisition", "true_return", "initial_true_return"}),
-    metrics=("true_return", "gap_closed", "ratings_to_95", "queries", "initial_true_return", "oracle_true_return"),
-    outcomes=frozenset({"ratings"}),
+    metrics=(
+        "true_return",
+        "gap_closed",
+        "ratings_to_95",
+        "queries_to_90",
+        "queries",
+        "effort",
+        "initial_true_return",
+        "oracle_true_return",
+    ),
+    # Results, not settings (``feedback`` and ``likelihood`` are settings: a sweep over them groups by them).
+    outcomes=frozenset({"ratings", "rating_queries", "comparison_queries"}),
     bars=("true_return", "gap_closed"),
 )
 IRL = Protocol(

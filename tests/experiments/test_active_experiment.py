@@ -184,3 +184,100 @@ def test_tensorboard_has_every_key_in_hparams_and_each_question(tmp_path):
     assert {f"question/outcome/o{i}" for i in range(3)} <= set(scalars)
     assert scalars["return/true_vs_ratings"][-1] == (result.summary.queries, pytest.approx(result.summary.true_return))
     assert "gp/log_marginal_likelihood" in scalars
+
+
+class ComparingRater(NoisyRater):
+    """NoisyRater that also compares, by the true reward with probit noise (0.05 on each)."""
+
+    def compare(self, first, second):
+        d = self.task.true_reward(first) - self.task.true_reward(second)
+        z = d + 0.05 * 2**0.5 * torch.randn(d.shape, generator=self.generator, dtype=d.dtype)
+        return torch.sign(z)
+
+
+class ClosingRater(ComparingRater):
+    """Closes (as a person leaving the page) at its ``at``-th comparison, after the earlier ones were committed."""
+
+    def __init__(self, task, at):
+        super().__init__(task)
+        self.calls, self.at = 0, at
+
+    def compare(self, first, second):
+        from rewardgp.raters.human import RaterClosed
+
+        self.calls += 1
+        if self.calls == self.at:
+            raise RaterClosed("gone")
+        return super().compare(first, second)
+
+
+def test_a_stopped_mixed_run_resumes_from_its_store_to_the_uninterrupted_end(tmp_path):
+    """feedback=mixed through the store: every comparison is committed there before use; a run whose
+    rater left mid-iteration resumes, with the answers stored before replayed, to the same end."""
+    from rewardgp.experiments.rundir import RunStopped
+    from rewardgp.raters.store import RatingStore
+
+    task = ToyTask()
+    mixed = replace(BASE, iterations=3, feedback="mixed", comparison_cost=0.5)
+    first = run(replace(mixed, run_dir=str(tmp_path / "straight")), task=task, rater=ComparingRater(task))
+    learner = first.learner
+    assert learner.comparisons and learner.ratings  # both kinds were asked
+    with RatingStore(tmp_path / "straight" / "ratings.sqlite") as store:
+        stored = store.comparisons()
+    assert [(c.first_id, c.second_id, c.answer) for c in stored] == [
+        (c.first_id, c.second_id, c.answer) for c in learner.comparisons
+    ]
+    summary = first.summary
+    assert (summary.feedback, summary.likelihood) == ("mixed", "gaussian")
+    assert summary.rating_queries + summary.comparison_queries == summary.queries
+    assert summary.effort == summary.rating_queries + 0.5 * summary.comparison_queries
+    assert [row["effort"] for row in first.history] == sorted(row["effort"] for row in first.history)
+    stopped = replace(mixed, run_dir=str(tmp_path / "stopped"))
+    with pytest.raises(RunStopped):
+        run(stopped, task=task, rater=ClosingRater(task, at=1))  # after three ratings of iteration 0
+    again = run(replace(stopped, resume=True), task=ToyTask(), rater=ComparingRater(task))
+    assert again.summary == replace(summary, experiment=again.summary.experiment)
+    assert again.history == first.history
+    assert [c.answer for c in again.learner.comparisons] == [c.answer for c in learner.comparisons]
+
+
+def test_tensorboard_shows_each_question_s_kind_and_the_effort(tmp_path):
+    task = ToyTask()
+    config = replace(BASE, iterations=2, feedback="comparisons", run_dir=str(tmp_path))
+    result = run(config, task=task, rater=ComparingRater(task))
+    scalars = {}
+    for accumulator in _events(tmp_path / "tb"):
+        for tag in accumulator.Tags()["scalars"]:
+            scalars[tag] = [(e.step, e.value) for e in accumulator.Scalars(tag)]
+    asked = result.learner.num_queries
+    assert scalars["question/kind"] == [(n, 1.0) for n in range(1, asked + 1)]  # 1: a comparison
+    assert [v for _, v in scalars["question/effort"]] == [float(n) for n in range(1, asked + 1)]
+    assert [v for _, v in scalars["queries/comparisons"]] == [r["comparison_queries"] for r in result.history]
+    assert {f"question/outcome/{part}/o{i}" for part in ("first", "second") for i in range(3)} <= set(scalars)
+    assert "question/comparison" in scalars and "question/rating" not in scalars
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"likelihood": "bounded"}, "likelihood=bounded needs the rater's scale"),
+        ({"feedback": "mixed", "model": "matern"}, "learns a FeedbackGP"),
+        ({"rater_scale": [0.0, 10.0], "acquisition": "epd"}, "acquisition=epd"),
+        ({"feedback": "comparisons", "rating_cost": -1.0}, "rating_cost must be a finite number > 0"),
+    ],
+)
+def test_bad_feedback_keys_are_refused_naming_them(tmp_path, change, message):
+    with pytest.raises(ValueError, match=message):
+        replace(BASE, run_dir=str(tmp_path), **change)
+
+
+def test_feedback_keys_at_their_defaults_leave_the_binding_and_run_directory_as_before(tmp_path):
+    from rewardgp.experiments.active import default_run_dir
+
+    plain = replace(BASE, run_dir=None)
+    assert not {"feedback", "likelihood", "rating_cost", "comparison_cost"} & set(plain.bound())
+    assert replace(BASE, feedback="mixed").bound()["feedback"] == "mixed"
+    assert default_run_dir(plain).endswith("_s7")
+    assert default_run_dir(replace(BASE, feedback="comparisons", likelihood="gaussian")).endswith(
+        "_s7_comparisons_gaussian"
+    )

@@ -354,3 +354,33 @@ def test_command_errors_are_one_line_with_status_2(sweep: Path, tmp_path: Path) 
     assert done.stderr.startswith("trainers.report: error: unknown setting key 'colour'")
     assert done.stderr.count("\n") == 1
     assert not (tmp_path / "r.md").exists()
+
+
+def test_runs_of_several_feedback_kinds_are_compared_by_feedback_with_their_effort(tmp_path: Path) -> None:
+    """Summaries with ``feedback`` (a setting) and questions by kind (results, not settings): the
+    report groups by feedback and shows the effort and the questions until 90 % of the gap."""
+    root = tmp_path / "kinds"
+    for feedback, costs in (("ratings", (1.0, 0.0)), ("comparisons", (0.0, 0.5)), ("mixed", (0.5, 0.25))):
+        for seed in SEEDS:
+            summary = active_summary("ucb", seed)
+            ratings, comparisons = 4 + seed, 6 + 2 * seed
+            summary.update(
+                feedback=feedback,
+                likelihood="bounded",
+                rating_queries=ratings,
+                comparison_queries=comparisons,
+                effort=costs[0] * ratings + costs[1] * comparisons,
+                queries_to_90=3 + seed,
+                config={**summary["config"], "feedback": feedback},
+            )
+            write_run(root / f"{feedback}_s{seed}", summary)
+    report = summarize(find_runs([root]))
+    assert report.settings == ("feedback",)
+    assert [row.setting for row in report.rows] == [("comparisons",), ("mixed",), ("ratings",)]
+    assert {"effort", "queries_to_90"} <= set(report.metrics)
+    for row in report.rows:
+        costs = {"ratings": (1.0, 0.0), "comparisons": (0.0, 0.5), "mixed": (0.5, 0.25)}[row.setting[0]]
+        want = [costs[0] * (4 + s) + costs[1] * (6 + 2 * s) for s in SEEDS]
+        assert row.stats["effort"].mean == pytest.approx(sum(want) / len(want))
+        assert row.stats["queries_to_90"].mean == pytest.approx(3 + sum(SEEDS) / len(SEEDS))
+    assert report.to_markdown().splitlines()[0].startswith("| feedback | n | true_return |")
