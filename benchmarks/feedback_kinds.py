@@ -19,7 +19,8 @@ asked when 90 % of the gap was first closed (median over the seeds that reach it
 The expert's noise is its default (7.5 % of the initial policy's spread), measured once per task.
 
 Usage: ``python -m benchmarks.feedback_kinds [--tasks via_point grasp] [--settings ...]
-[--seeds 100 101 ...] [--iterations N]``, one thread, one run at a time. Runs are cached under
+[--seeds 100 101 ...] [--iterations N]``, one thread, one run at a time per process (processes
+for other tasks or settings may run beside it; they share the oracles). Runs are cached under
 ``runs/benchmarks/feedback_kinds`` (a finished run is read back, a stopped one resumed); results
 go to ``benchmarks/results/feedback_kinds.txt`` and ``.json``.
 """
@@ -69,6 +70,7 @@ def _slug(name: str) -> str:
 def one_run(task: str, setting: str | None, seed: int, *, iterations: int, noise: float) -> dict[str, Any]:
     """One learner (``setting``) or the oracle (``setting=None``) for one seed, cached in its run directory."""
     from rewardgp.experiments.active import ActiveExperiment, run
+    from rewardgp.experiments.rundir import RunDirectoryError
 
     run_dir = RUNS / task / ("oracle" if setting is None else _slug(setting)) / f"seed{seed}"
     if (run_dir / "result.json").exists():
@@ -88,7 +90,15 @@ def one_run(task: str, setting: str | None, seed: int, *, iterations: int, noise
         progress=False,
     )
     start, cpu = time.perf_counter(), time.process_time()
-    result = run(config)
+    try:
+        result = run(config)
+    except RunDirectoryError:
+        if setting is not None:
+            raise
+        # Another process of this benchmark runs this oracle now: take its result when it is there.
+        while not (run_dir / "result.json").exists():
+            time.sleep(20)
+        return json.loads((run_dir / "result.json").read_text())
     summary = result.summary
     row = {
         "task": task,
