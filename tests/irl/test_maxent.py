@@ -66,10 +66,15 @@ def test_the_prior_splits_a_duplicated_feature_evenly_and_the_fit_converges(gene
     features = torch.cat([base, base[:, :1]], dim=1)
     expert = soft_value_iteration(mdp, base @ torch.tensor([1.5, -1.0], dtype=torch.float64)).policy
     demos = sample_demonstrations(mdp, expert, num_trajectories=30, horizon=6, generator=generator)
-    result = maxent_irl(mdp, features, demos, init=torch.tensor([2.0, 0.0, -1.0], dtype=torch.float64))
+    init = torch.tensor([2.0, 0.0, -1.0], dtype=torch.float64)
+    tight = maxent_irl(mdp, features, demos, init=init, tolerance_change=1e-13, tolerance=1e-12)
+    assert abs(float(tight.weights[0] - tight.weights[2])) < 1e-4
+    assert abs(float(tight.weights[0])) > 0.1
+    # The default stop (1e-8 nats per step) sees the uneven split only through the prior's
+    # shallow curvature l2 / 2 along w_0 - w_2, so it stops near, not at, the even one.
+    result = maxent_irl(mdp, features, demos, init=init)
     assert result.optimization.converged
-    assert abs(float(result.weights[0] - result.weights[2])) < 1e-4
-    assert abs(float(result.weights[0])) > 0.1
+    assert abs(float(result.weights[0] - result.weights[2])) < 1e-2
 
 
 def test_soft_vi_tolerance_keeps_the_objective_error_under_a_tenth_of_the_change_stop(generator):
