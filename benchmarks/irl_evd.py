@@ -21,7 +21,7 @@ import json
 import statistics
 from pathlib import Path
 
-from benchmarks._common import results_machine, set_threads
+from benchmarks._common import machine_info, results_machine, set_threads
 from rewardgp.experiments.irl import IRLExperiment, run_protocol
 
 RESULTS = Path(__file__).parent / "results"
@@ -37,7 +37,8 @@ def run_points(env: str, size: int, counts: list[int], seeds: dict[int, int], pa
                     continue
                 cfg = IRLExperiment(method=method, env=env, size=size, demos=demos, seed=seed, progress=False)
                 summary = run_protocol(cfg).summary
-                point = {k: summary[k] for k in ("method", "demos", "seed", "evd_train", "evd_transfer", "fit_seconds")}
+                keys = ("method", "demos", "seed", "evd_train", "evd_transfer", "fit_seconds", "fit_process_seconds")
+                point = {k: summary[k] for k in keys}
                 points.append(point)
                 path.write_text(json.dumps(points, indent=1) + "\n")
                 print(
@@ -51,7 +52,7 @@ def run_points(env: str, size: int, counts: list[int], seeds: dict[int, int], pa
 def table(points: list[dict], counts: list[int]) -> list[str]:
     lines = [
         f"{'demos':>5} {'seeds':>5} {'MaxEnt train':>13} {'GPIRL train':>12} {'MaxEnt transfer':>16} "
-        f"{'GPIRL transfer':>15} {'MaxEnt s':>9} {'GPIRL s':>8}"
+        f"{'GPIRL transfer':>15} {'MaxEnt s':>9} {'GPIRL s':>8} {'MaxEnt cpu':>10} {'GPIRL cpu':>9}"
     ]
     lines.append("-" * len(lines[0]))
     for demos in counts:
@@ -67,13 +68,14 @@ def table(points: list[dict], counts: list[int]) -> list[str]:
             spread = statistics.stdev(values) / len(values) ** 0.5 if len(values) > 1 else 0.0
             return f"{statistics.mean(values):.2f}+-{spread:.2f}"
 
-        def secs(method: str, cell: dict = cell) -> str:
-            return f"{statistics.median(p['fit_seconds'] for p in cell[method]):.1f}"
+        def secs(method: str, key: str = "fit_seconds", cell: dict = cell) -> str:
+            values = [p[key] for p in cell[method] if key in p]
+            return f"{statistics.median(values):.1f}" if values else "-"
 
         lines.append(
             f"{demos:>5} {len(cell['gpirl']):>5} {stat('maxent', 'evd_train'):>13} {stat('gpirl', 'evd_train'):>12} "
             f"{stat('maxent', 'evd_transfer'):>16} {stat('gpirl', 'evd_transfer'):>15} {secs('maxent'):>9} "
-            f"{secs('gpirl'):>8}"
+            f"{secs('gpirl'):>8} {secs('maxent', 'fit_process_seconds'):>10} {secs('gpirl', 'fit_process_seconds'):>9}"
         )
     return lines
 
@@ -140,8 +142,10 @@ def main() -> None:
     text = "\n".join(
         [
             machine,
-            f"EVD (mean +- standard error over seeds) on {args.env}, size {args.size}; fit seconds are medians",
+            f"EVD (mean +- standard error over seeds) on {args.env}, size {args.size}; fit seconds are medians "
+            "(s: wall, cpu: process time, one thread)",
             *lines,
+            f"load average at the end (1, 5, 15 min): {machine_info()['load_average']}",
         ]
     )
     print(text)

@@ -165,9 +165,10 @@ def run_protocol(cfg: IRLExperiment, *, logger: RunLogger | None = None) -> IRLR
     length = cfg.demo_length or (8 if cfg.env == "objectworld" else 32)
     expert = soft_value_iteration(world.mdp, world.reward).policy
     demos = sample_demonstrations(world.mdp, expert, num_trajectories=cfg.demos, horizon=length, generator=generator)
-    start = time.perf_counter()
+    start, start_process = time.perf_counter(), time.process_time()
     result, objective = IRL_METHODS.get(cfg.method)(cfg, world, demos, generator=generator, logger=logger)
     fit_seconds = time.perf_counter() - start
+    fit_process_seconds = time.process_time() - start_process
 
     worlds = [world] + [
         build_world(cfg.env, cfg.size, generator=generator, determinism=cfg.determinism, discount=cfg.discount)
@@ -192,6 +193,7 @@ def run_protocol(cfg: IRLExperiment, *, logger: RunLogger | None = None) -> IRLR
         "evd_transfer": float(np.mean(evds[1:])) if evds[1:] else None,
         "evd_transfer_each": evds[1:],
         "fit_seconds": fit_seconds,
+        "fit_process_seconds": fit_process_seconds,
         "objective": objective[-1] if objective else None,
         "states": world.mdp.num_states,
         "features": int(world.features.shape[1]),
