@@ -6,7 +6,10 @@ The page shows the rollout to rate as an animation of the arm (rendered offscree
 from the model the outcome features come from; via point red, goal green), a rating control
 on the run's scale, *Submit* and *Skip this one*, and how many questions have been asked and
 how many the learner expects to ask. It polls the server, so the next question appears when
-the learner asks it, without reloading.
+the learner asks it, without reloading. A comparison question shows the two rollouts side by
+side (the first on the left) with *Left better*, *About equal*, *Right better* and *Skip*
+(keys ``1`` or the left arrow, ``=``, ``2`` or the right arrow, ``s``); its answer is
+``{"query_id": 7, "answer": "left" | "right" | "equal"}`` (or ``"skip": true``).
 
 Safety. The server listens on 127.0.0.1 unless told otherwise; any other address needs
 ``allow_remote=True`` and then every request must carry the random access token printed at
@@ -47,7 +50,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
 from urllib.parse import urlsplit
 
-from rewardgp.raters.feedback import Query
+from rewardgp.raters.feedback import ABOUT_EQUAL, FIRST_BETTER, SECOND_BETTER, Query
 from rewardgp.raters.human import (
     HumanRater,
     RaterClosed,
@@ -73,7 +76,10 @@ _COLOUR = re.compile(r"^#[0-9a-fA-F]{6}$")
 MAX_BODY_BYTES = 4096
 _MAX_NESTING = 4  # an answer is one flat object; this leaves room to say "must be a number" of [5]
 _MAX_DIGITS = 20  # a query id fits in 19 (SQLite's rowid); float() of a 309-digit integer overflows
-_ANSWER_KEYS = ("query_id", "value", "skip")
+_ANSWER_KEYS = ("query_id", "value", "answer", "skip")
+#: A comparison's answers as the page sends them, and the codes they are stored as.
+COMPARISON_ANSWERS = {"left": FIRST_BETTER, "right": SECOND_BETTER, "equal": ABOUT_EQUAL}
+_SAID = {FIRST_BETTER: "left better", SECOND_BETTER: "right better", ABOUT_EQUAL: "about equal"}
 _SEND_BYTES = 64 * 1024
 
 
@@ -233,6 +239,8 @@ class _Open:
     query: Query
     media: bytes | None
     features: list[tuple[str, str]]
+    second_media: bytes | None = None  # a comparison's right-hand rollout
+    second_features: list[tuple[str, str]] | None = None
     answer: float | None = None
     done: threading.Event = field(default_factory=threading.Event)
 
@@ -330,7 +338,7 @@ class WebRater(HumanRater):
         self._cond = threading.Condition()
         self._open: _Open | None = None
         self._last: Query | None = None
-        self._media: dict[int, bytes] = {}
+        self._media: dict[tuple[int, str], bytes] = {}
         self._closed_queries: set[int] = set()
         self._store: RatingStore | None = None
         self._finished = False
@@ -447,27 +455,51 @@ class WebRater(HumanRater):
             self._server = None
 
     # ------------------------------------------------------------------ the learner's side
+    def _animation(self, rollout: Rollouts, rollout_id: int, store: RatingStore | None) -> bytes | None:
+        if self.render is None:
+            return None
+        return render_animation(
+            self.render,
+            rollout,
+            rollout_id=rollout_id,
+            render_dir=self.render_dir,
+            store=store,
+            every=self.frames_every,
+        )
+
     def ask(self, rollout: Rollouts, query: Query, *, store: RatingStore | None = None) -> float:
         """Show the question on the page and wait for its answer (``nan``: skipped)."""
         if self._server is None:
             self.start()
-        media = None
-        if self.render is not None:
-            media = render_animation(
-                self.render,
-                rollout,
-                rollout_id=query.rollout_id,
-                render_dir=self.render_dir,
-                store=store,
-                every=self.frames_every,
-            )
-        current = _Open(query, media, outcome_lines(rollout, self.outcome_names))
+        media = self._animation(rollout, query.rollout_id, store)
+        return self._wait(_Open(query, media, outcome_lines(rollout, self.outcome_names)), store)
+
+    def ask_comparison(
+        self, first: Rollouts, second: Rollouts, query: Query, *, store: RatingStore | None = None
+    ) -> float:
+        """Show both rollouts side by side and wait for the answer: 1 (left better), -1, 0 or ``nan`` (skipped)."""
+        if self._server is None:
+            self.start()
+        current = _Open(
+            query,
+            self._animation(first, query.rollout_id, store),
+            outcome_lines(first, self.outcome_names),
+            second_media=self._animation(second, query.second_rollout_id, store),
+            second_features=outcome_lines(second, self.outcome_names),
+        )
+        return self._wait(current, store)
+
+    def _wait(self, current: _Open, store: RatingStore | None) -> float:
+        query = current.query
         with self._cond:
             self._store = store
             self._open = current
             self._last = query
-            if media is not None:
-                self._media = {query.query_id: media}
+            self._media = {}
+            if current.media is not None:
+                self._media[(query.query_id, "left")] = current.media
+            if current.second_media is not None:
+                self._media[(query.query_id, "right")] = current.second_media
             self._cond.notify_all()
             while not current.done.is_set():
                 if self._finished:
@@ -480,8 +512,10 @@ class WebRater(HumanRater):
         """Check and apply one answer from the page: ``(HTTP status, JSON reply)``.
 
         ``payload`` is the decoded JSON body: ``{"query_id": int, "value": number or text}``
-        or ``{"query_id": int, "skip": true}`` (``skip`` a JSON boolean, never with a value).
-        Refused answers change nothing.
+        for a rating question, ``{"query_id": int, "answer": "left" | "right" | "equal"}`` for a
+        comparison question, or ``{"query_id": int, "skip": true}`` (``skip`` a JSON boolean,
+        never with a value or an answer). The answer is committed to the store before the
+        reply; refused answers change nothing.
         """
         if not isinstance(payload, dict):
             return 400, {"error": "the answer must be a JSON object with query_id and value (or skip)"}
@@ -491,13 +525,17 @@ class WebRater(HumanRater):
         unknown = sorted(set(payload) - set(_ANSWER_KEYS))
         if unknown:
             return 400, {
-                "error": f"the answer has unknown fields {_short(unknown)}; it takes query_id and value (or skip); "
-                "nothing changed"
+                "error": f"the answer has unknown fields {_short(unknown)}; it takes query_id and value (a comparison: "
+                "answer), or skip; nothing changed"
             }
         skip = payload.get("skip", False)
         if not isinstance(skip, bool):  # not 1 or 0: a skip is meant or it is not
             return 400, {"error": f"skip must be true or false; got {_short(skip)}; nothing changed"}
-        if skip and "value" in payload:
+        if "value" in payload and "answer" in payload:
+            return 400, {
+                "error": "an answer gives a value (a rating) or an answer (a comparison), not both; nothing changed"
+            }
+        if skip and ("value" in payload or "answer" in payload):
             return 400, {"error": "an answer skips or gives a value, not both; nothing changed"}
         with self._cond:
             current = self._open
@@ -509,9 +547,27 @@ class WebRater(HumanRater):
                 else:
                     reason = f"question {qid} is not open: the open question is {current.query.query_id}"
                 return 409, {"error": reason + "; nothing changed"}
+            comparison = current.query.is_comparison
             if skip:
                 value = math.nan
+            elif comparison:
+                said = payload.get("answer")
+                if "answer" not in payload:
+                    return 400, {
+                        "error": f"question {qid} compares two rollouts: the answer needs answer 'left', 'right' or "
+                        "'equal' (or skip); nothing changed"
+                    }
+                if not isinstance(said, str) or said not in COMPARISON_ANSWERS:
+                    return 400, {
+                        "error": f"answer must be 'left', 'right' or 'equal'; got {_short(said)}; nothing changed"
+                    }
+                value = COMPARISON_ANSWERS[said]
             else:
+                if "answer" in payload:
+                    return 400, {
+                        "error": f"question {qid} asks for a rating: the answer needs a value, not answer; "
+                        "nothing changed"
+                    }
                 if "value" not in payload:
                     return 400, {"error": "the answer has no value; nothing changed"}
                 try:
@@ -521,8 +577,9 @@ class WebRater(HumanRater):
             if self._store is not None:
                 from rewardgp.raters.store import QueryClosedError
 
+                commit = self._store.answer_comparison if comparison else self._store.answer
                 try:
-                    self._store.answer(qid, value, rater=self.name)
+                    commit(qid, value, rater=self.name)
                 except QueryClosedError as err:
                     return 409, {"error": str(err)}
                 except ValueError as err:
@@ -532,12 +589,17 @@ class WebRater(HumanRater):
             self._closed_queries.add(qid)
             self._open = None
             self._cond.notify_all()
-        message = (
-            f"Skipped question {current.query.number}."
-            if skip
-            else f"Saved {value:g} for question {current.query.number}."
-        )
-        return 200, {"ok": True, "message": message, "query_id": qid, "value": None if skip else value}
+        number = current.query.number
+        if skip:
+            message = f"Skipped question {number}."
+        elif comparison:
+            message = f"Saved '{_SAID[value]}' for question {number}."
+        else:
+            message = f"Saved {value:g} for question {number}."
+        reply = {"ok": True, "message": message, "query_id": qid, "value": None if skip else value}
+        if comparison:
+            reply["answer"] = None if skip else payload["answer"]
+        return 200, reply
 
     def state(self) -> dict[str, Any]:
         """What the page shows now (JSON)."""
@@ -562,7 +624,14 @@ class WebRater(HumanRater):
                 "number": q.number,
                 "media": f"/media/{q.query_id}.gif" if current.media is not None else None,
                 "features": current.features,
+                "comparison": q.is_comparison,
             }
+            if q.is_comparison:
+                question["second_rollout_id"] = q.second_rollout_id
+                question["second_media"] = (
+                    f"/media/{q.query_id}-right.gif" if current.second_media is not None else None
+                )
+                question["second_features"] = current.second_features
         return {
             "status": status,
             "title": self.title,
@@ -664,10 +733,17 @@ class WebRater(HumanRater):
 
         @app.get("/media/<int:query_id>.gif")
         def media(query_id: int) -> Response:
+            return animation(query_id, "left")
+
+        @app.get("/media/<int:query_id>-right.gif")
+        def media_right(query_id: int) -> Response:
+            return animation(query_id, "right")
+
+        def animation(query_id: int, side: str) -> Response:
             with self._cond:
-                data = self._media.get(query_id)
+                data = self._media.get((query_id, side))
             if data is None:
-                return refuse(404, f"no animation for question {query_id}")
+                return refuse(404, f"no animation for question {query_id}" + (" (right)" if side == "right" else ""))
             # In pieces: the idle timeout bounds each send, so a slow link gets it per piece, not for the whole.
             pieces = (data[i : i + _SEND_BYTES] for i in range(0, len(data), _SEND_BYTES))
             response = Response(pieces, mimetype="image/gif")

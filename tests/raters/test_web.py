@@ -455,3 +455,142 @@ def test_a_stale_page_is_told_its_question_is_closed(asking, chromium):
     wait.until(lambda d: form.get_attribute("data-query-id") not in ("", str(q["query_id"])))
     assert "closed" in error.text
     driver.save_screenshot(str(ARTIFACTS / "stale_page.png"))
+
+
+# ---------------------------------------------------------------------------- comparisons
+def coloured_render(rollouts, index, *, every):
+    """Frames of one colour per rollout: by its first outcome, 1 red, -1 blue, 2 green."""
+    colours = {1.0: (220, 30, 30), -1.0: (30, 30, 220), 2.0: (30, 200, 30)}
+    colour = colours[float(rollouts.outcomes[index, 0])]
+    return np.broadcast_to(np.array(colour, dtype=np.uint8), (2, 24, 32, 3)).copy()
+
+
+@pytest.fixture
+def comparing(tmp_path):
+    """A web rater rendering rollouts, and a learner thread waiting on three comparisons."""
+    from rewardgp.raters.asker import ask_comparisons
+
+    store = RatingStore(tmp_path / "ratings.sqlite")
+    batch = Rollouts(
+        contexts=torch.zeros(3, 1, dtype=torch.float64),
+        parameters=torch.zeros(3, 2, dtype=torch.float64),
+        outcomes=torch.tensor([[1.0, 0.5], [-1.0, 0.25], [2.0, -0.5]], dtype=torch.float64),
+    )
+    store.record_rollouts(batch, rollout_ids=[0, 1, 2], iteration=0)
+    rater = WebRater(port=0, poll_ms=100, render=coloured_render, render_dir=tmp_path / "renders", output=io.StringIO())
+    rater.start()
+    result = {}
+    a, b = [0, 1, 2], [1, 2, 0]
+
+    def learner():
+        try:
+            result["answers"] = ask_comparisons(
+                store, rater, batch[a], batch[b], first_ids=a, second_ids=b, iteration=0, kind="query"
+            )
+        except BaseException as err:
+            result["error"] = err
+
+    thread = threading.Thread(target=learner, daemon=True)
+    thread.start()
+    yield rater, store, thread, result
+    rater.close()
+    thread.join(timeout=5)
+    store.close()
+
+
+def test_a_comparison_is_answered_left_right_or_equal_and_committed_first(comparing):
+    rater, store, thread, result = comparing
+    q = open_question(rater)
+    qid = q["query_id"]
+    assert q["comparison"] and (q["rollout_id"], q["second_rollout_id"]) == (0, 1)
+    assert q["features"][0] == ["o0", "1"] and q["second_features"][0] == ["o0", "-1"]
+    # both animations are served, each the rendering of its own rollout
+    for url, rid in ((q["media"], 0), (q["second_media"], 1)):
+        status, gif, response = request(rater, "GET", url)
+        assert status == 200 and response.getheader("Content-Type") == "image/gif"
+        assert gif == (store.rendering(rid)[0]).read_bytes()
+    assert request(rater, "GET", q["media"])[1] != request(rater, "GET", q["second_media"])[1]
+    before = store.snapshot()
+    for body, code, message in [
+        ({"query_id": qid, "value": 5}, 400, "compares two rollouts: the answer needs answer 'left'"),
+        ({"query_id": qid, "answer": "up"}, 400, "answer must be 'left', 'right' or 'equal'; got 'up'"),
+        ({"query_id": qid, "answer": 1}, 400, "answer must be 'left'"),
+        ({"query_id": qid, "answer": "left", "value": 5}, 400, "not both"),
+        ({"query_id": qid, "answer": "left", "skip": True}, 400, "not both"),
+        ({"query_id": qid, "answer": "left", "why": "x"}, 400, "unknown fields"),
+        ({"query_id": qid + 1, "answer": "left"}, 409, "is not open"),
+    ]:
+        status, reply, _ = request(rater, "POST", "/api/answer", body)
+        assert status == code and message in reply["error"], (body, status, reply)
+        assert store.snapshot() == before
+    for raw, headers, code, message in [
+        (json.dumps({"query_id": qid, "answer": "left"}), {"Content-Type": "application/json", "Origin": "http://evil.example"}, 403, "other sites"),
+        (json.dumps({"query_id": qid, "answer": "left"}), {"Content-Type": "application/json", "Host": "evil.example"}, 400, "loopback"),
+        (f"query_id={qid}&answer=left", {"Content-Type": "application/x-www-form-urlencoded"}, 415, "as JSON"),
+    ]:  # fmt: skip
+        status, reply, _ = request(rater, "POST", "/api/answer", raw=raw, headers=headers)
+        assert status == code and message in reply["error"]
+        assert store.snapshot() == before
+    assert not result and thread.is_alive()
+
+    status, reply, _ = request(rater, "POST", "/api/answer", {"query_id": qid, "answer": "right"})
+    assert status == 200 and reply["message"] == "Saved 'right better' for question 1." and reply["value"] == -1.0
+    assert store.comparison(qid).answer == -1.0 and store.comparison(qid).rater == "web"  # committed before the reply
+    second = open_question(rater, after=qid)
+    status, reply, _ = request(rater, "POST", "/api/answer", {"query_id": qid, "answer": "left"})  # replayed
+    assert status == 409 and "closed" in reply["error"] and store.comparison(qid).answer == -1.0
+    assert request(rater, "POST", "/api/answer", {"query_id": second["query_id"], "answer": "equal"})[0] == 200
+    third = open_question(rater, after=second["query_id"])
+    assert request(rater, "POST", "/api/answer", {"query_id": third["query_id"], "skip": True})[1]["message"] == (
+        "Skipped question 3."
+    )
+    thread.join(timeout=10)
+    assert "error" not in result
+    answers = [c.answer for c in result["answers"]]
+    assert answers[:2] == [-1.0, 0.0] and math.isnan(answers[2]) and result["answers"] == store.comparisons()
+
+
+def test_a_person_compares_side_by_side_in_chromium(comparing, chromium):
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.common.keys import Keys
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    rater, store, thread, result = comparing
+    driver = chromium
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    driver.get(rater.url)
+    wait = WebDriverWait(driver, 30, poll_frequency=0.05)
+    compare = driver.find_element(By.ID, "compare")
+    status = driver.find_element(By.ID, "status")
+    colour = (
+        "const img = document.getElementById(arguments[0]);"
+        "if (!img.complete || img.naturalWidth === 0) return null;"
+        "const c = document.createElement('canvas'); c.width = img.naturalWidth; c.height = img.naturalHeight;"
+        "const ctx = c.getContext('2d'); ctx.drawImage(img, 0, 0);"
+        "const d = ctx.getImageData(4, 4, 1, 1).data; const r = img.getBoundingClientRect();"
+        "return [d[0], d[1], d[2], r.left, r.top];"
+    )
+    previous = ""
+    actions = [("click", "left-better", "Saved 'left better' for question 1."),
+               ("key", Keys.ARROW_RIGHT, "Saved 'right better' for question 2."),
+               ("key", "=", "Saved 'about equal' for question 3.")]  # fmt: skip
+    expected = [(220, 30, 30), (30, 30, 220), (30, 200, 30)]  # rollouts 0, 1, 2: red, blue, green
+    for k, (how, what, said) in enumerate(actions):
+        wait.until(lambda d, p=previous: compare.get_attribute("data-query-id") not in ("", p))
+        previous = compare.get_attribute("data-query-id")
+        left = wait.until(lambda d: d.execute_script(colour, "left-animation"))
+        right = wait.until(lambda d: d.execute_script(colour, "right-animation"))
+        # each shows its own rollout (pairs (0, 1), (1, 2), (2, 0)), side by side, the first on the left
+        assert tuple(left[:3]) == expected[k] and tuple(right[:3]) == expected[(k + 1) % 3], (left, right)
+        assert left[3] < right[3] and abs(left[4] - right[4]) < 2
+        assert driver.find_element(By.ID, "form").get_attribute("hidden")  # no rating control for a comparison
+        assert driver.find_element(By.ID, "progress").text.startswith(f"Questions asked: {k + 1}")
+        if k == 0:
+            driver.save_screenshot(str(ARTIFACTS / "comparison.png"))
+        if how == "click":
+            driver.find_element(By.ID, what).click()
+        else:
+            driver.find_element(By.TAG_NAME, "body").send_keys(what)
+        wait.until(lambda d, s=said: s in status.text)
+    thread.join(timeout=20)
+    assert "error" not in result and [c.answer for c in store.comparisons()] == [1.0, -1.0, 0.0]

@@ -1,4 +1,5 @@
-// The rating page: polls the learner's state, shows the open question, sends answers.
+// The rating page: polls the learner's state, shows the open question (a rating of one rollout, or a
+// comparison of two side by side), sends answers.
 // Every text is set with textContent: nothing from the server or the person becomes HTML.
 "use strict";
 
@@ -7,7 +8,11 @@
   const $ = (id) => document.getElementById(id);
   const form = $("form"), slider = $("slider"), input = $("value");
   const submit = $("submit"), skip = $("skip"), img = $("animation");
+  const pair = $("pair"), compare = $("compare"), leftImg = $("left-animation"), rightImg = $("right-animation");
+  const choices = { left: $("left-better"), equal: $("about-equal"), right: $("right-better") };
+  const compareSkip = $("compare-skip");
   let shown = null;      // query_id on display
+  let comparing = false; // the question on display is a comparison
   let sending = false;
   let keepError = false; // a refused answer's message stays up when the page moves on
   let pollMs = 500;
@@ -23,7 +28,33 @@
   }
 
   function setEnabled(on) {
-    for (const el of [slider, input, submit, skip]) el.disabled = !on;
+    for (const el of [slider, input, submit, skip]) el.disabled = !on || comparing;
+    for (const el of [choices.left, choices.equal, choices.right, compareSkip]) el.disabled = !on || !comparing;
+  }
+
+  function showImage(el, url) {
+    if (url) {
+      el.src = withToken(url);
+      el.hidden = false;
+    } else {
+      el.hidden = true;
+      el.removeAttribute("src");
+    }
+  }
+
+  function showFeatures(q) {
+    const body = $("features").tBodies[0];
+    body.replaceChildren();
+    if (q.comparison) {
+      const head = body.insertRow();
+      for (const text of ["", "left", "right"]) head.insertCell().textContent = text;
+    }
+    q.features.forEach(([name, value], i) => {
+      const row = body.insertRow();
+      row.insertCell().textContent = name;
+      row.insertCell().textContent = value;
+      if (q.comparison) row.insertCell().textContent = q.second_features[i][1];
+    });
   }
 
   function progressText(s) {
@@ -61,7 +92,26 @@
     shown = q.query_id;
     form.dataset.queryId = String(q.query_id);
     $("waiting").hidden = true;
-    if (q.media) {
+    comparing = Boolean(q.comparison);
+    form.hidden = comparing;
+    compare.hidden = !comparing;
+    compare.dataset.queryId = comparing ? String(q.query_id) : "";
+    document.querySelector("main").classList.toggle("wide", comparing);
+    $("details-summary").textContent = comparing ? "Details of these rollouts" : "Details of this rollout";
+    if (comparing) {
+      img.hidden = true;
+      img.removeAttribute("src");
+      pair.hidden = false;
+      showImage(leftImg, q.media);
+      showImage(rightImg, q.second_media);
+      $("left-caption").textContent = "Left: rollout " + q.rollout_id;
+      $("right-caption").textContent = "Right: rollout " + q.second_rollout_id;
+      if (!q.media && !q.second_media) {
+        $("waiting").hidden = false;
+        $("waiting").textContent = "No animation for this task: compare them by their outcome features below.";
+        $("details").open = true;
+      }
+    } else if (q.media) {
       img.src = withToken(q.media);
       img.hidden = false;
     } else { // a task without a renderer: its outcome features are all there is to see
@@ -71,25 +121,22 @@
       $("waiting").textContent = "No animation for this task: rate it by its outcome features below.";
       $("details").open = true;
     }
+    if (!comparing) pair.hidden = true;
     showLegend(s.legend || []);
-    $("legend").hidden = !q.media || !(s.legend || []).length;
+    $("legend").hidden = !(q.media || q.second_media) || !(s.legend || []).length;
     const mid = (s.scale.low + s.scale.high) / 2;
     const start = s.scale.step === null ? mid : s.scale.low + Math.round((mid - s.scale.low) / s.scale.step) * s.scale.step;
     slider.value = start;
     input.value = String(start);
-    $("meta").textContent = "Question " + q.number + " · rollout " + q.rollout_id + " · iteration " + q.iteration +
-      " · " + q.kind;
-    const body = $("features").tBodies[0];
-    body.replaceChildren();
-    for (const [name, value] of q.features) {
-      const row = body.insertRow();
-      row.insertCell().textContent = name;
-      row.insertCell().textContent = value;
-    }
+    const which = comparing
+      ? "rollout " + q.rollout_id + " (left) vs rollout " + q.second_rollout_id + " (right)"
+      : "rollout " + q.rollout_id;
+    $("meta").textContent = "Question " + q.number + " · " + which + " · iteration " + q.iteration + " · " + q.kind;
+    showFeatures(q);
     if (!keepError) $("error").textContent = "";
     keepError = false;
     setEnabled(true);
-    input.focus();
+    if (comparing) choices.equal.focus(); else input.focus();
   }
 
   function showWaiting(s) {
@@ -97,6 +144,8 @@
     form.dataset.queryId = "";
     setEnabled(false);
     img.hidden = true;
+    pair.hidden = true;
+    compare.dataset.queryId = "";
     $("legend").hidden = true;
     $("waiting").hidden = false;
     $("waiting").textContent = s.status === "finished"
@@ -170,5 +219,19 @@
   });
   form.addEventListener("submit", (e) => { e.preventDefault(); send({ value: input.value }); });
   skip.addEventListener("click", () => send({ skip: true }));
+  for (const [answer, button] of Object.entries(choices)) button.addEventListener("click", () => send({ answer }));
+  compareSkip.addEventListener("click", () => send({ skip: true }));
+  const KEYS = { "1": "left", ArrowLeft: "left", "2": "right", ArrowRight: "right", "=": "equal" };
+  document.addEventListener("keydown", (e) => {
+    if (!comparing || shown === null || sending || e.altKey || e.ctrlKey || e.metaKey) return;
+    if (e.target instanceof HTMLInputElement) return;
+    if (KEYS[e.key]) {
+      e.preventDefault();
+      send({ answer: KEYS[e.key] });
+    } else if (e.key === "s" || e.key === "S") {
+      e.preventDefault();
+      send({ skip: true });
+    }
+  });
   poll();
 })();
