@@ -233,22 +233,23 @@ class _StandardDual:
         """``(y, alpha)`` of the small-epsilon limit, ``b x (1 + k)``.
 
         As eta grows, ``g ~ eta eps + E_q[R] + Var_q(A) / (2 eta)``: alpha is the q-weighted
-        least-squares fit of the rewards on the features and ``eta = sd_q(A) / sqrt(2 eps)``.
+        least-squares fit of the rewards on the features and ``eta = sd_q(A) / sqrt(2 eps)``,
+        corrected by the third cumulant of the residuals. It saves about one Newton
+        iteration of five on contextual problems (``benchmarks/reps_speed.py``).
         """
         r, free = self.r, self.free
-        if free.shape[1] == 0:
+        (n, k), q = free.shape, None if self.log_q is None else torch.exp(self.log_q)
+        if k == 0:
             residual, alpha = r, None
-        elif self.log_q is None:
-            alpha = torch.linalg.lstsq(free, r.mT).solution.mT
-            residual = torch.addmm(r, alpha, free.mT, alpha=-1)
         else:
-            root_q = torch.exp(0.5 * self.log_q)
-            alpha = torch.linalg.lstsq(free * root_q.unsqueeze(-1), (r * root_q).mT).solution.mT
+            # The normal equations with a tiny ridge: duplicated features stay solvable (on any device).
+            weighted = free if q is None else free * (n * q).unsqueeze(-1)
+            ridge = 1e-8 * n * torch.eye(k, dtype=r.dtype, device=r.device)
+            alpha = torch.linalg.solve(torch.addmm(ridge, weighted.mT, free), (r @ weighted).mT).mT
             residual = torch.addmm(r, alpha, free.mT, alpha=-1)
-        if self.log_q is None:
+        if q is None:
             variance = residual.var(-1, correction=0, keepdim=True)
         else:
-            q = torch.exp(self.log_q)
             variance = (q * (residual - residual @ q.unsqueeze(-1)) ** 2).sum(-1, keepdim=True)
         # KL(beta = 1/eta) ~ k2 beta^2 / 2 + k3 beta^3 / 3 (cumulants of A under q): one Newton
         # step for the cubic from the quadratic's root, kept within a factor 2 of it.
