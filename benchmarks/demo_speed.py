@@ -294,10 +294,11 @@ def section_tables(args: argparse.Namespace) -> None:
     seeds = list(range(args.seed_offset, args.seed_offset + args.seeds))
     variants = {name: {"acquisition": name} for name in ("pi", "ei", "ucb", "hedge", "epd")}
     variants |= {"random": {"mode": "random"}}
-    variants |= {f"lambda={lam}": {"threshold": lam} for lam in (0.0, 0.5, 1.0, 2.0, 3.0)}
+    variants |= {f"lambda={lam}": {"threshold": lam} for lam in args.lambdas}
+    seeds_of = {label: seeds[: args.lambda_seeds] if label.startswith("lambda") else seeds for label in variants}
     jobs = []
     for label, change in variants.items():
-        for seed in seeds:
+        for seed in seeds_of[label]:
             for rule_name in RULES:
                 job = {
                     "task": TASK,
@@ -318,13 +319,13 @@ def section_tables(args: argparse.Namespace) -> None:
     table = summarise(rows, oracle)
     title = (
         f"active-reward rows under both refit rules: {args.iterations} iterations x 30 rollouts, seeds "
-        f"{seeds[0]}-{seeds[-1]}"
+        f"{seeds[0]}-{seeds[-1]} (the lambda rows: the first {args.lambda_seeds}); the oracle of each seed"
     )
-    lines = [format_table(table, title), "", "per seed: final true return, ratings (exhaustive | rule)"]
+    lines = [format_table(table, title), "", "per seed: final true return/ratings, exhaustive | rule"]
     by = {(r["name"], r["seed"]): r for r in rows}
     for label in variants:
         cells = []
-        for seed in seeds:
+        for seed in seeds_of[label]:
             a, b = by[(f"{label} [exhaustive]", seed)], by[(f"{label} [rule]", seed)]
             cells.append(f"{a['final']:.3f}/{a['queries']} | {b['final']:.3f}/{b['queries']}")
         lines.append(f"{label:12} " + "   ".join(cells))
@@ -339,6 +340,8 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--seed-offset", type=int, default=5)
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--lambdas", type=float, nargs="+", default=[0.0, 0.5, 1.0, 2.0, 3.0], help="tables")
+    parser.add_argument("--lambda-seeds", type=int, default=5, help="tables: seeds of the lambda rows")
     parser.add_argument("--thresholds", type=float, nargs="+", default=[1.5, 0.5], help="gains: the lambdas")
     args = parser.parse_args()
     set_threads(1)
