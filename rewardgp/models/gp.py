@@ -44,14 +44,18 @@ class RefitRule:
 
     A refit starts warm (the previous hyperparameters). It also starts fresh (the factory's
     initial values) while there are few ratings, where poor optima live, and then each time
-    the number of ratings reaches the next power of two (so O(log n) fresh fits in a run).
-    Between those, the warm fit is skipped, and the model only conditioned on the new
-    ratings with the previous hyperparameters, when the start is already nearly stationary:
+    the number of ratings reaches the next power of two: O(log n) fresh fits in a run instead
+    of one at every refit (in the demo's runs the fresh start never ended meaningfully above
+    the warm one: ``benchmarks/results/demo_speed_gains.txt``).
+
+    ``skip_below`` can also skip the warm fit, conditioning on the new ratings with the
+    previous hyperparameters, where the start is already nearly stationary:
     ``n * max|g|^2 < skip_below``, with ``g`` the gradient of the per-rating log marginal
-    likelihood (with priors) in the optimiser's raw hyperparameters. A fit from there gains
-    about ``n |g|^2 / (2 h)`` nats for a curvature ``h`` per rating; the threshold, with the
-    gains measured in the demo's runs, is in ``benchmarks/results/demo_speed.txt``. The
-    decision reads only the ratings and the previous model, so a resumed run makes it again.
+    likelihood (with priors) in the optimiser's raw hyperparameters (:meth:`RewardGP.fit_gradient`).
+    It is off by default: in the same runs a threshold that skips a useful share of the fits
+    also skipped fits that gained a lot (the same file).
+
+    The decision reads only the ratings and the model refitted, so a resumed run makes it again.
 
     Attributes:
         fresh_up_to: Up to this many ratings every refit also starts fresh.
