@@ -1,29 +1,29 @@
-"""Continuous IOC on the paper's tasks (Levine and Koltun 2012, section 7; issue 5).
+"""Continuous IOC on the paper's tasks (Levine and Koltun 2012, section 7; issues 5 and 17).
+
+Every point is run on the benchmark seeds :data:`SEEDS` (100, 101, ...), on which nothing was
+tuned: the fixes of issue 17 were developed on seeds 0-7. Each run is the library's protocol
+(:func:`rewardgp.experiments.ioc.run_protocol`) with its defaults; the test starts and every
+evaluation depend only on the task and the seed (:mod:`rewardgp._seeds`), so the linear and the
+GP reward of one seed are scored on the same test starts against the same true-optimal paths.
 
 Sections (``--section``; all by default):
 
-- ``plane``: reward loss against the number of examples (4 to 64) for the linear and the GP
-  reward, from locally and from globally optimal examples, next to MaxEnt IRL on the discretised
-  plane (30 x 30 cells, 7 x 7 actions, finite horizon; :func:`rewardgp.irl.ioc.discretized_maxent`).
-  The paper: both IOC variants reach near-zero loss even from locally optimal examples, where
-  the discretised MaxEnt does not.
-- ``noise``: 16 locally optimal plane examples with Gaussian control noise of standard deviation
-  0.01 to 0.1 added, both variants.
-- ``arm``: reward loss and fitting time against the number of arm links (2 to 8), 16 locally
-  optimal examples of 32 steps, both variants; the size a discretisation would need (10 cells
-  per state dimension, 5 actions per joint) next to it. The fit of the linear reward on the
-  8-link arm is the issue's "under 2 minutes" target.
-- ``driving``: each style learned from 16 globally optimal examples; the learned driver's speed,
-  lane changes and distances against the true-style driver's, from 32 test scenes.
+- ``plane``: 16 and 32 locally optimal examples (``--counts`` for others, ``--global`` adds
+  globally optimal ones, ``--maxent`` the discretised MaxEnt baseline), linear and GP reward.
+- ``noise``: 16 locally optimal plane examples with Gaussian control noise (``--noise``, 0.05
+  by default) added, the learner's likelihood assuming that noise (``likelihood_noise``).
+- ``arm``: 2 to 8 links, 16 locally optimal examples of 32 steps (``--arm-seeds`` seeds).
+- ``driving``: each style from 16 globally optimal examples (``--driving-seeds`` seeds, 16 test
+  scenes); the learned driver's speed, lane changes and distances next to the true style's.
 
-Reward losses are means over start states of (true return of the true-optimal path) minus (true
-return of the path optimal under the learned reward), with the relative loss
-``sum(loss) / |sum(optimal return)|`` next to them; "train" from the examples' starts, "test"
-from 32 random starts. Results go to ``benchmarks/results/ioc.json`` (each run as it finishes),
-the tables to ``ioc.txt`` and the figure to ``ioc.png``.
+Reward losses are relative: ``sum(loss) / |sum(optimal return)|`` from the random test starts
+(32; driving 16), 0 is perfect. The tables give, per point, the mean over seeds, its standard
+error and the worst seed. Results go to ``benchmarks/results/ioc.json`` (each run as it
+finishes; a rerun skips what is there), the tables to ``ioc.txt``, the figure to ``ioc.png``.
 
-Usage: ``python -m benchmarks.ioc [--section plane noise arm driving] [--seeds 2] [--threads 1]``
-(``--report-only`` redraws the figure and tables from the JSON).
+Usage: ``python -m benchmarks.ioc [--section plane noise arm driving] [--seeds 8] [--methods linear gp]``
+(several processes may share the JSON, e.g. one per section; ``--report-only`` redraws the
+figure and tables from it).
 """
 
 from __future__ import annotations
@@ -37,9 +37,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-import torch
-
-from benchmarks._common import results_machine, set_threads
+from benchmarks._common import mean_se, results_machine, set_threads
+from rewardgp._seeds import ioc_test_stream, ioc_train_eval_stream, stream
 from rewardgp.experiments.ioc import IOCExperiment, run_protocol
 from rewardgp.irl.ioc import StageReward
 from rewardgp.irl.maxent import discretized_maxent
@@ -48,9 +47,19 @@ from rewardgp.tasks.plane import Plane
 
 RESULTS = Path(__file__).parent / "results"
 JSON = RESULTS / "ioc.json"
-COUNTS = (4, 8, 16, 32, 64)
-NOISE = (0.0, 0.01, 0.02, 0.05, 0.1)
+#: The benchmark seeds (nothing was tuned on them; development used 0-7).
+SEEDS = tuple(range(100, 108))
+COUNTS = (16, 32)
 LINKS = (2, 3, 4, 5, 6, 7, 8)
+STYLES = ("aggressive", "evasive", "tailgating")
+#: Issue 17's targets: (section, case) -> {method: (statistic, bound)}.
+TARGETS = {
+    ("plane", "local d16"): {"linear": ("worst", 0.05), "gp": ("worst", 0.10)},
+    ("plane", "local d32"): {"linear": ("worst", 0.05), "gp": ("worst", 0.05)},
+    ("noise", "noise 0.05"): {"linear": ("mean", 0.10), "gp": ("mean", 0.30)},
+    **{("driving", style): {"linear": ("worst", 0.10), "gp": ("worst", 0.10)} for style in STYLES},
+    **{("arm", f"links {n}"): {"linear": ("worst", 0.07), "gp": ("worst", 0.15)} for n in LINKS},
+}
 
 
 def load() -> list[dict]:
@@ -63,18 +72,31 @@ def save(rows: list[dict]) -> None:
 
 
 def record(rows: list[dict], row: dict) -> None:
-    rows[:] = [r for r in rows if r["key"] != row["key"]] + [row]
+    """Add ``row`` to the JSON as it is on disk now (several benchmark processes may share it)."""
+    rows[:] = [r for r in load() if r["key"] != row["key"]] + [row]
     save(rows)
+
+
+def case_of(section: str, cfg: IOCExperiment) -> str:
+    if section == "plane":
+        return f"{cfg.optimal} d{cfg.demos}"
+    if section == "noise":
+        return f"noise {cfg.noise}"
+    if section == "arm":
+        return f"links {cfg.links}"
+    return cfg.style
 
 
 def ioc_row(section: str, cfg: IOCExperiment) -> dict:
     out = run_protocol(cfg)
     s = out.summary
     row = {
-        "key": f"{section}/{cfg.task}/{cfg.reward}/{cfg.optimal}/d{cfg.demos}/n{cfg.noise}/l{cfg.links}/{cfg.style}/s{cfg.seed}",
+        "key": key_of(section, cfg.reward, cfg),
         "section": section,
+        "case": case_of(section, cfg),
         "method": cfg.reward,
         **{k: s[k] for k in ("task", "optimal", "demos", "noise", "seed", "fit_seconds", "iterations", "converged")},
+        "likelihood_noise": cfg.likelihood_noise,
         "links": cfg.links,
         "style": cfg.style,
         "loss_train": s["reward_loss_train"],
@@ -88,21 +110,26 @@ def ioc_row(section: str, cfg: IOCExperiment) -> dict:
     return row
 
 
+def key_of(section: str, method: str, cfg: IOCExperiment) -> str:
+    return f"{section}/{case_of(section, cfg)}/{method}/s{cfg.seed}"
+
+
 def maxent_row(optimal: str, demos_count: int, seed: int) -> dict:
-    """MaxEnt on the discretised plane with the same examples and test starts as the IOC runs."""
+    """MaxEnt on the discretised plane with the IOC runs' examples and test starts."""
     task = Plane()
-    generator = torch.Generator().manual_seed(seed)
-    demos = demonstrations(task, demos_count, optimal=optimal, restarts=8, generator=generator)
+    demos = demonstrations(task, demos_count, optimal=optimal, restarts=8, generator=stream(seed))
     result = discretized_maxent(task.discretize(cells=30, action_cells=7), task, demos)
     w = result.weights
     F = task.grid**2
     learned = StageReward(lambda z: task.state_features(z) @ w[:F], lambda u: task.control_features(u) @ w[F:])
-    test_starts = task.sample_starts(32, generator=generator)
-    train = reward_loss(task, learned, demos.starts, restarts=8, generator=generator)
-    test = reward_loss(task, learned, test_starts, restarts=8, generator=generator)
+    test_generator = ioc_test_stream(seed)
+    test_starts = task.sample_starts(32, generator=test_generator)
+    train = reward_loss(task, learned, demos.starts, restarts=8, generator=ioc_train_eval_stream(seed))
+    test = reward_loss(task, learned, test_starts, restarts=8, generator=test_generator)
     return {
-        "key": f"plane/plane/maxent/{optimal}/d{demos_count}/s{seed}",
+        "key": f"plane/{optimal} d{demos_count}/maxent/s{seed}",
         "section": "plane",
+        "case": f"{optimal} d{demos_count}",
         "method": "maxent",
         "task": "plane",
         "optimal": optimal,
@@ -120,109 +147,130 @@ def maxent_row(optimal: str, demos_count: int, seed: int) -> dict:
 
 def line(row: dict) -> str:
     return (
-        f"{row['section']:>7} {row['method']:>6} {row.get('optimal', ''):>6} d={row['demos']:<3} noise={row['noise']:<5} "
-        f"links={row.get('links', '-')!s:<2} {row.get('style', '') if row['task'] == 'driving' else '':<10} "
-        f"seed={row['seed']} loss train {row['loss_train']:8.3f} ({row['relative_train']:6.3f}) test "
-        f"{row['loss_test']:8.3f} ({row['relative_test']:6.3f}) fit {row['fit_seconds']:7.1f} s"
+        f"{row['section']:>7} {row['case']:>12} {row['method']:>6} seed={row['seed']} loss train "
+        f"{row['loss_train']:8.3f} ({row['relative_train']:6.3f}) test {row['loss_test']:8.3f} "
+        f"({row['relative_test']:6.3f}) fit {row['fit_seconds']:7.1f} s"
     )
 
 
-def run_section(section: str, seeds: int, rows: list[dict]) -> None:
-    done = {r["key"] for r in rows}
+def plan(args: argparse.Namespace) -> list[tuple[str, dict[str, Any]]]:
+    """The runs, interleaved seed by seed so that a stopped benchmark has every point's first seeds."""
+    seeds = SEEDS[: args.seeds]
+    jobs: list[tuple[str, dict[str, Any]]] = []
+    methods = [m for m in ("linear", "gp") if m in args.methods]
+    for i, seed in enumerate(seeds):
+        if "plane" in args.section:
+            for optimal in ("local", "global") if args.global_ else ("local",):
+                for n in args.counts:
+                    for reward in methods:
+                        jobs.append(("plane", {"reward": reward, "demos": n, "optimal": optimal, "seed": seed}))
+                    if args.maxent:
+                        jobs.append(("maxent", {"optimal": optimal, "demos": n, "seed": seed}))
+        if "noise" in args.section:
+            for noise in args.noise:
+                for reward in methods:
+                    fields = {"reward": reward, "demos": 16, "noise": noise, "likelihood_noise": noise}
+                    jobs.append(("noise", {**fields, "seed": seed}))
+        if "arm" in args.section and i < args.arm_seeds:
+            for links in LINKS:
+                for reward in methods:
+                    jobs.append(("arm", {"task": "arm", "reward": reward, "links": links, "demos": 16, "seed": seed}))
+        if "driving" in args.section and i < args.driving_seeds:
+            for style in STYLES:
+                for reward in methods:
+                    fields = {"task": "driving", "reward": reward, "style": style, "optimal": "global"}
+                    jobs.append(("driving", {**fields, "demos": 16, "test_starts": 16, "seed": seed}))
+    return jobs
 
-    def go(**fields: Any) -> None:
+
+def run_jobs(jobs: list[tuple[str, dict[str, Any]]], rows: list[dict]) -> None:
+    done = {r["key"] for r in rows}
+    for section, fields in jobs:
+        if section == "maxent":
+            key = f"plane/{fields['optimal']} d{fields['demos']}/maxent/s{fields['seed']}"
+            if key not in done:
+                row = maxent_row(fields["optimal"], fields["demos"], fields["seed"])
+                record(rows, row)
+                print(line(row), flush=True)
+            continue
         cfg = IOCExperiment(progress=False, **fields)
-        key_probe = f"{section}/{cfg.task}/{cfg.reward}/{cfg.optimal}/d{cfg.demos}/n{cfg.noise}/l{cfg.links}/{cfg.style}/s{cfg.seed}"
-        if key_probe in done:
-            return
+        if key_of(section, cfg.reward, cfg) in done:
+            continue
         row = ioc_row(section, cfg)
         record(rows, row)
         print(line(row), flush=True)
 
-    if section == "plane":
-        for seed in range(seeds):
-            for optimal in ("local", "global"):
-                for n in COUNTS:
-                    for reward in ("linear", "gp"):
-                        go(task="plane", reward=reward, demos=n, optimal=optimal, seed=seed)
-                    key = f"plane/plane/maxent/{optimal}/d{n}/s{seed}"
-                    if key not in done:
-                        row = maxent_row(optimal, n, seed)
-                        record(rows, row)
-                        print(line(row), flush=True)
-    elif section == "noise":
-        for seed in range(seeds):
-            for noise in NOISE:
-                for reward in ("linear", "gp"):
-                    go(task="plane", reward=reward, demos=16, noise=noise, seed=seed)
-    elif section == "arm":
-        for links in LINKS:
-            for reward in ("linear", "gp"):
-                go(task="arm", reward=reward, links=links, demos=16, seed=0)
-    elif section == "driving":
-        for style in ("aggressive", "evasive", "tailgating"):
-            for reward in ("linear", "gp"):
-                go(task="driving", reward=reward, style=style, demos=16, optimal="global", seed=0)
+
+def statistics_of(rows: list[dict]) -> dict[tuple[str, str, str], dict[str, float]]:
+    """Per (section, case, method): mean, standard error and worst (largest) relative test loss."""
+    groups: dict[tuple[str, str, str], list[float]] = {}
+    for r in rows:
+        if math.isfinite(r["relative_test"]):
+            groups.setdefault((r["section"], r["case"], r["method"]), []).append(r["relative_test"])
+    out = {}
+    for k, values in groups.items():
+        m, se = mean_se(values)
+        out[k] = {"mean": m, "se": se, "worst": max(values), "n": len(values)}
+    return out
+
+
+def cell(stats: dict[str, float] | None) -> str:
+    if stats is None:
+        return "-"
+    se = "" if math.isnan(stats["se"]) else f" +- {stats['se']:.3f}"
+    return f"{stats['mean']:.3f}{se} (worst {stats['worst']:.3f}, n={stats['n']})"
 
 
 def summarise(rows: list[dict]) -> None:
-    def mean(values):
-        values = [v for v in values if v is not None and math.isfinite(v)]
-        return sum(values) / len(values) if values else math.nan
-
-    plane = [r for r in rows if r["section"] == "plane"]
-    if plane:
-        print("\nplane: mean relative reward loss over seeds (test / train), by number of examples")
-        print(f"{'method':>7} {'optimal':>7} " + " ".join(f"{n:>15}" for n in COUNTS))
-        for method in ("linear", "gp", "maxent"):
-            for optimal in ("local", "global"):
-                cells = []
-                for n in COUNTS:
-                    sel = [r for r in plane if r["method"] == method and r["optimal"] == optimal and r["demos"] == n]
-                    cells.append(
-                        f"{mean([r['relative_test'] for r in sel]):6.3f} / {mean([r['relative_train'] for r in sel]):6.3f}"
-                        if sel
-                        else f"{'-':>15}"
-                    )
-                print(f"{method:>7} {optimal:>7} " + " ".join(f"{c:>15}" for c in cells))
-    noise = [r for r in rows if r["section"] == "noise"]
-    if noise:
-        print("\nnoise: mean relative reward loss (test / train), 16 local examples")
-        print(f"{'method':>7} " + " ".join(f"{s:>15}" for s in NOISE))
-        for method in ("linear", "gp"):
-            cells = []
-            for s in NOISE:
-                sel = [r for r in noise if r["method"] == method and r["noise"] == s]
-                cells.append(
-                    f"{mean([r['relative_test'] for r in sel]):6.3f} / {mean([r['relative_train'] for r in sel]):6.3f}"
-                    if sel
-                    else "-"
-                )
-            print(f"{method:>7} " + " ".join(f"{c:>15}" for c in cells))
+    stats = statistics_of(rows)
+    for section in ("plane", "noise", "arm", "driving"):
+        cases = sorted({k[1] for k in stats if k[0] == section}, key=_case_order)
+        if not cases:
+            continue
+        methods = [m for m in ("linear", "gp", "maxent") if any((section, c, m) in stats for c in cases)]
+        print(f"\n{section}: relative test reward loss, mean +- standard error over seeds (worst seed, seeds)")
+        for case in cases:
+            parts = []
+            for method in methods:
+                s = stats.get((section, case, method))
+                target = TARGETS.get((section, case), {}).get(method)
+                verdict = ""
+                if target is not None and s is not None:
+                    statistic, bound = target
+                    met = s[statistic] <= bound
+                    verdict = f" [{statistic} <= {bound}: {'met' if met else 'MISSED'}]"
+                parts.append(f"{method} {cell(s)}{verdict}")
+            print(f"  {case:>12}: " + "; ".join(parts))
     arm = [r for r in rows if r["section"] == "arm"]
     if arm:
-        print("\narm: 16 local examples, 32 steps; relative loss test / train, fit seconds; discretised size")
+        print("\narm: fit seconds (mean over seeds)")
         for links in LINKS:
             cells = []
             for method in ("linear", "gp"):
-                sel = [r for r in arm if r["method"] == method and r["links"] == links]
-                cells.append(
-                    f"{method} {sel[0]['relative_test']:6.3f} / {sel[0]['relative_train']:6.3f} {sel[0]['fit_seconds']:6.1f} s"
-                    if sel
-                    else f"{method} -"
-                )
-            states, actions = 10 ** (2 * links), 5**links
-            print(f"links={links}  " + "   ".join(cells) + f"   discretised: {states:.0e} states x {actions} actions")
+                sel = [r["fit_seconds"] for r in arm if r["method"] == method and r["links"] == links]
+                cells.append(f"{method} {sum(sel) / len(sel):6.1f} s" if sel else f"{method} -")
+            print(f"  links={links}  " + "   ".join(cells))
     driving = [r for r in rows if r["section"] == "driving"]
     if driving:
-        print("\ndriving: 16 global examples per style; behaviour from 32 test scenes (true-style driver -> learned)")
-        for r in driving:
+        print("\ndriving: behaviour from the test scenes (true-style driver -> learned), per seed")
+        for r in sorted(driving, key=lambda r: (STYLES.index(r["style"]), r["method"], r["seed"])):
             b = r["behaviour"]
             parts = [
                 f"{k} {b['true'][k]:.2f} -> {b['learned'][k]:.2f}"
                 for k in ("speed", "lane_changes", "nearest", "gap_ahead")
             ]
-            print(f"{r['style']:>10} {r['method']:>6}: relative loss {r['relative_test']:.3f}; " + "; ".join(parts))
+            print(
+                f"  {r['style']:>10} {r['method']:>6} seed {r['seed']}: relative loss {r['relative_test']:.3f}; "
+                + "; ".join(parts)
+            )
+
+
+def _case_order(case: str) -> tuple[Any, ...]:
+    parts = case.split()
+    numbers = [float(p.lstrip("d")) for p in parts if p.lstrip("d").replace(".", "", 1).isdigit()]
+    if case in STYLES:
+        return (STYLES.index(case),)
+    return (parts[0], *numbers)
 
 
 def figure(rows: list[dict]) -> None:
@@ -231,66 +279,43 @@ def figure(rows: list[dict]) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(14, 4), constrained_layout=True)
-    plane = [r for r in rows if r["section"] == "plane"]
-    styles = {"linear": "C0", "gp": "C1", "maxent": "C2"}
-    for method, colour in styles.items():
-        for optimal, ls in (("local", "-"), ("global", "--")):
-            xs, ys = [], []
-            for n in COUNTS:
-                sel = [
-                    r["relative_test"]
-                    for r in plane
-                    if r["method"] == method and r["optimal"] == optimal and r["demos"] == n
-                ]
-                if sel:
-                    xs.append(n)
-                    ys.append(sum(sel) / len(sel))
-            if xs:
-                axes[0].plot(xs, ys, ls, color=colour, marker="o", label=f"{method} ({optimal})")
-    axes[0].set_xscale("log", base=2)
-    axes[0].set_xlabel("examples")
-    axes[0].set_ylabel("relative test reward loss")
-    axes[0].set_title("plane")
-    axes[0].axhline(0, color="grey", lw=0.5)
-    axes[0].legend(fontsize=7)
-    noise = [r for r in rows if r["section"] == "noise"]
-    for method in ("linear", "gp"):
-        xs = [s for s in NOISE if any(r["method"] == method and r["noise"] == s for r in noise)]
-        ys = [
-            sum(r["relative_test"] for r in noise if r["method"] == method and r["noise"] == s)
-            / sum(1 for r in noise if r["method"] == method and r["noise"] == s)
-            for s in xs
-        ]
-        if xs:
-            axes[1].plot(xs, ys, marker="o", color=styles[method], label=method)
-    axes[1].set_xlabel("control noise std")
-    axes[1].set_title("plane, 16 noisy local examples")
-    axes[1].set_ylabel("relative test reward loss")
-    axes[1].legend(fontsize=7)
-    arm = [r for r in rows if r["section"] == "arm"]
-    for method in ("linear", "gp"):
-        sel = sorted((r for r in arm if r["method"] == method), key=lambda r: r["links"])
-        if sel:
-            axes[2].plot(
-                [r["links"] for r in sel],
-                [r["fit_seconds"] for r in sel],
-                marker="o",
-                color=styles[method],
-                label=method,
-            )
-    axes[2].set_yscale("log")
-    axes[2].set_xlabel("arm links")
-    axes[2].set_ylabel("fit seconds")
-    axes[2].set_title("arm, 16 local examples")
-    axes[2].legend(fontsize=7)
+    stats = statistics_of(rows)
+    panels = [s for s in ("plane", "noise", "arm", "driving") if any(k[0] == s for k in stats)]
+    if not panels:
+        return
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.8), constrained_layout=True, squeeze=False)
+    colours = {"linear": "C0", "gp": "C1", "maxent": "C2"}
+    for ax, section in zip(axes[0], panels, strict=True):
+        cases = sorted({k[1] for k in stats if k[0] == section}, key=_case_order)
+        for j, method in enumerate(("linear", "gp", "maxent")):
+            xs = [i for i, c in enumerate(cases) if (section, c, method) in stats]
+            if not xs:
+                continue
+            means = [stats[(section, cases[i], method)]["mean"] for i in xs]
+            worst = [stats[(section, cases[i], method)]["worst"] for i in xs]
+            shift = [x + 0.12 * (j - 1) for x in xs]
+            ax.plot(shift, means, "o", color=colours[method], label=f"{method} mean")
+            ax.plot(shift, worst, "v", color=colours[method], alpha=0.5, label=f"{method} worst seed")
+        ax.set_xticks(range(len(cases)))
+        ax.set_xticklabels(cases, rotation=30, fontsize=7)
+        ax.axhline(0, color="grey", lw=0.5)
+        ax.set_title(section)
+        ax.set_ylabel("relative test reward loss")
+        ax.legend(fontsize=6)
     fig.savefig(RESULTS / "ioc.png", dpi=110)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--section", nargs="+", default=["plane", "noise", "arm", "driving"])
-    parser.add_argument("--seeds", type=int, default=2)
+    parser.add_argument("--seeds", type=int, default=len(SEEDS), help=f"the first N of {SEEDS}")
+    parser.add_argument("--counts", type=int, nargs="+", default=list(COUNTS))
+    parser.add_argument("--global", dest="global_", action="store_true", help="also globally optimal examples")
+    parser.add_argument("--maxent", action="store_true", help="also MaxEnt on the discretised plane")
+    parser.add_argument("--noise", type=float, nargs="+", default=[0.05])
+    parser.add_argument("--arm-seeds", type=int, default=1)
+    parser.add_argument("--driving-seeds", type=int, default=1)
+    parser.add_argument("--methods", nargs="+", default=["linear", "gp"])
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--report-only", action="store_true")
     args = parser.parse_args()
@@ -298,17 +323,19 @@ def main() -> None:
     machine = results_machine(RESULTS / "ioc.txt", redrawn=args.report_only)
     print(machine, flush=True)
     rows = load()
-    started = time.perf_counter()
+    started, cpu = time.perf_counter(), time.process_time()
     if not args.report_only:
-        for section in args.section:
-            run_section(section, args.seeds, rows)
+        run_jobs(plan(args), rows)
     with contextlib.redirect_stdout(io.StringIO()) as tables:
         summarise(rows)
     print(tables.getvalue(), end="")
     (RESULTS / "ioc.txt").write_text(f"{machine}\n" + tables.getvalue().lstrip("\n"))
     figure(rows)
     if not args.report_only:
-        print(f"\n(threads={args.threads}; {time.perf_counter() - started:.0f} s)")
+        print(
+            f"\n(threads={args.threads}; {time.perf_counter() - started:.0f} s wall, "
+            f"{time.process_time() - cpu:.0f} s CPU)"
+        )
 
 
 if __name__ == "__main__":

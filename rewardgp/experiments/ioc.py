@@ -49,11 +49,11 @@ IOC_TASKS.register("driving", help="highway driving in `style` (rewardgp.tasks.d
 #: Parametric rewards by name: ``entry(cfg, task, demos, generator) -> IOCReward``.
 IOC_REWARDS: Registry[Any] = Registry("IOC reward")
 IOC_REWARDS.register("linear", help="linear in the task's features")(
-    lambda cfg, task, demos, generator: LinearReward.for_task(task)
+    lambda cfg, task, demos, generator: LinearReward.for_task(task, **cfg.reward_options)
 )
 IOC_REWARDS.register("gp", help="a GP on the reward inputs (GPIRL's kernel) plus linear control costs")(
     lambda cfg, task, demos, generator: GPReward.for_task(
-        task, demos, num_inducing=cfg.num_inducing, generator=generator
+        task, demos, num_inducing=cfg.num_inducing, generator=generator, **cfg.reward_options
     )
 )
 
@@ -66,6 +66,7 @@ class IOCExperiment:
         task: ``plane``, ``arm``, ``driving`` (:data:`IOC_TASKS`) or the import path of your own.
         task_options: Keyword arguments of the task's constructor.
         reward: ``linear`` (in the task's features) or ``gp`` (a GP on the reward inputs).
+        reward_options: Keyword arguments of the reward's constructor (e.g. ``value_std``).
         links: ``task=arm``: the number of links (2 to 8).
         style: ``task=driving``: ``aggressive``, ``evasive`` or ``tailgating``.
         demos: Examples.
@@ -74,7 +75,10 @@ class IOCExperiment:
         test_starts: Random start states the reward loss is measured from.
         restarts: Trajectory-optimisation starts (``None``: 8 on the plane, 4 otherwise).
         num_inducing: ``reward=gp``: inducing inputs.
-        scale_prior_mean: The weak prior on the reward's scale (:class:`rewardgp.irl.ioc.Profile`).
+        scale_prior_mean: The prior mean of the reward's scale (:class:`rewardgp.irl.ioc.Profile`);
+            ``None``: the reward model's own (:attr:`rewardgp.irl.ioc.IOCReward.scale_prior_mean`).
+        likelihood_noise: The control noise the likelihood assumes
+            (:func:`rewardgp.irl.ioc.noisy_laplace_log_likelihood`); 0: eq. 4, exact examples.
         max_iter: The fit's L-BFGS iterations.
         seed: Seeds the examples, the control noise, the reward model (inducing inputs) and the
             evaluation, each from its own stream (:mod:`rewardgp._seeds`): the test starts and the
@@ -87,6 +91,7 @@ class IOCExperiment:
     task: str = "plane"
     task_options: dict[str, Any] = field(default_factory=dict)
     reward: str = "linear"
+    reward_options: dict[str, Any] = field(default_factory=dict)
     links: int = 2
     style: str = "aggressive"
     demos: int = 16
@@ -95,7 +100,8 @@ class IOCExperiment:
     test_starts: int = 32
     restarts: int | None = None
     num_inducing: int = 64
-    scale_prior_mean: float = 10.0
+    scale_prior_mean: float | None = None
+    likelihood_noise: float = 0.0
     max_iter: int = 500
     seed: int = 0
     threads: int = 1
@@ -113,6 +119,10 @@ class IOCExperiment:
             raise ValueError(f"demos and test_starts must be >= 1; got {self.demos} and {self.test_starts}")
         if self.noise < 0:
             raise ValueError(f"noise must be >= 0; got {self.noise}")
+        if not self.likelihood_noise >= 0:
+            raise ValueError(f"likelihood_noise must be >= 0; got {self.likelihood_noise}")
+        if self.scale_prior_mean is not None and not self.scale_prior_mean > 0:
+            raise ValueError(f"scale_prior_mean must be positive or None; got {self.scale_prior_mean}")
 
     @property
     def trajopt_restarts(self) -> int:
@@ -184,6 +194,7 @@ def run_protocol(cfg: IOCExperiment, *, logger: RunLogger | None = None) -> IOCR
         model,
         demos,
         scale_prior_mean=cfg.scale_prior_mean,
+        noise=cfg.likelihood_noise,
         max_iter=cfg.max_iter,
         progress=cfg.progress,
         callback=log_objective,

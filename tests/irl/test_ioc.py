@@ -285,7 +285,7 @@ def test_fit_from_an_infeasible_start_drives_the_dummy_to_zero(generator):
     theta_r = find_feasible_dummy(likelihood, init)
     assert bool(likelihood.terms(init, theta_r / 2).feasible.all())
     assert not bool(likelihood.terms(init, theta_r / 4).feasible.all())
-    result = fit(task, model, demos, init=init, max_iter=40)
+    result = fit(task, model, demos, init=init, max_iter=40, scale_prior_mean=10.0)
     assert result.theta_r <= 1e-5
     assert len(result.rounds) >= 2 and result.rounds[-1].theta_r < 1e-3 * result.rounds[0].theta_r
     # The multiplier only ever pushes theta_r down, and mu never shrinks.

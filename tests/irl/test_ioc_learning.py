@@ -70,3 +70,20 @@ def test_discretised_maxent_fits_the_discretised_plane():
     assert torch.isfinite(result.weights).all()
     flat = discretized_maxent(discrete, task, demos, max_iter=0)
     assert result.log_likelihood > flat.log_likelihood
+
+
+def test_gp_reward_learns_the_plane_on_every_one_of_several_seeds():
+    # Seeds 10-12 were not used to choose anything (development used 0-7, the benchmark 100-107).
+    # A reward that knows only the control cost loses more than half of the true-optimal return.
+    for seed in (10, 11, 12):
+        demos = demonstrations(TASK, 16, optimal="local", generator=torch.Generator().manual_seed(seed))
+        model = GPReward.for_task(TASK, demos, num_inducing=36, generator=torch.Generator().manual_seed(seed))
+        result = fit(TASK, model, demos, max_iter=200)
+        test = TASK.sample_starts(12, generator=torch.Generator().manual_seed(100 + seed))
+        evaluate = torch.Generator().manual_seed(200 + seed)
+        learned = reward_loss(TASK, result.reward, test, restarts=3, generator=evaluate)
+        flat = StageReward(lambda z: z[..., 0] * 0.0, TASK.true_control_reward)
+        evaluate = torch.Generator().manual_seed(200 + seed)
+        baseline = reward_loss(TASK, flat, test, restarts=3, generator=evaluate, optimal_paths=learned.optimal_paths)
+        assert baseline.relative > 0.5
+        assert learned.relative < 0.4, (seed, learned.relative)

@@ -68,7 +68,8 @@ class Likelihood:
         task: The dynamics and reward inputs.
         reward: The parametric reward.
         demos: The demonstrations.
-        scale_prior_mean: ``s_0``, the prior mean of the reward's scale (:class:`Profile`).
+        scale_prior_mean: ``s_0``, the prior mean of the reward's scale (:class:`Profile`);
+            ``None``: the reward's own (:attr:`rewardgp.irl.ioc.IOCReward.scale_prior_mean`).
         noise: ``sigma``, the standard deviation of a Gaussian perturbation of each control of
             the examples (:func:`rewardgp.irl.ioc.noisy_laplace_log_likelihood`); 0: the examples
             are exact MaxEnt samples (eq. 4) and the scale is profiled out (:meth:`profile`);
@@ -81,7 +82,7 @@ class Likelihood:
         reward: IOCReward,
         demos: Trajectories,
         *,
-        scale_prior_mean: float = 10.0,
+        scale_prior_mean: float | None = None,
         noise: float = 0.0,
     ) -> None:
         if demos.controls.shape[-1] != task.control_dim or demos.starts.shape[-1] != task.state_dim:
@@ -89,6 +90,8 @@ class Likelihood:
                 f"demos must have d_x = {task.state_dim} and d_u = {task.control_dim}; "
                 f"got {demos.starts.shape[-1]} and {demos.controls.shape[-1]}"
             )
+        if scale_prior_mean is None:
+            scale_prior_mean = reward.scale_prior_mean
         if not scale_prior_mean > 0:
             raise ValueError(f"scale_prior_mean must be positive; got {scale_prior_mean}")
         if not (math.isfinite(noise) and noise >= 0):
@@ -288,7 +291,7 @@ def fit(
     demos: Trajectories,
     *,
     init: dict[str, Tensor] | None = None,
-    scale_prior_mean: float = 10.0,
+    scale_prior_mean: float | None = None,
     noise: float = 0.0,
     max_iter: int = 500,
     max_rounds: int = 20,
@@ -321,7 +324,8 @@ def fit(
         reward: The parametric reward (its first control weight fixes the normalisation).
         demos: The demonstrations.
         init: Initial parameters (default: ``reward.initial_params``).
-        scale_prior_mean: ``s_0`` of the scale's prior (:class:`Profile`): larger is weaker.
+        scale_prior_mean: ``s_0`` of the scale's prior (:class:`Profile`): larger is weaker;
+            ``None``: the reward's own (:attr:`rewardgp.irl.ioc.IOCReward.scale_prior_mean`).
         noise: The examples' control noise ``sigma`` (:class:`Likelihood`): with ``sigma > 0``
             the likelihood is :func:`~rewardgp.irl.ioc.noisy_laplace_log_likelihood` and the
             log-scale is learned with the reward (from the noiseless profile's ``s*``).

@@ -41,6 +41,12 @@ class IOCReward(ABC):
         dtype: The dtype of the parameters.
     """
 
+    #: ``s_0``, the prior mean of the scale the fit uses unless told (:class:`~rewardgp.irl.ioc.fit.Profile`).
+    #: For exactly optimal examples ``s* q / 2`` weighs stationarity against ``1/2 log|-H|``, and
+    #: ``s*`` stops at ``n s_0 / 2`` where the reward can make every gradient vanish: ``s_0`` then
+    #: sets how much gradient the fit trades for curvature (README, "Continuous inverse optimal control").
+    scale_prior_mean: float = 10.0
+
     def __init__(
         self, control_features: Callable[[Tensor], Tensor], *, control_dim: int, dtype: torch.dtype = torch.float64
     ) -> None:
@@ -113,6 +119,13 @@ class IOCReward(ABC):
 class LinearReward(IOCReward):
     """``r(x_t, u_t) = w^T f(z_t) + chi(u_t)``, linear in given state features (section 4).
 
+    A reward linear in the right features can make exactly optimal examples exactly stationary,
+    so stationarity should hold as a constraint and ``1/2 log|-H|`` only choose among the rewards
+    that satisfy it: ``scale_prior_mean = 1000``. At 10, ``s* <= n s_0 / 2`` left the gradient
+    cheap enough that the fit inflated the state weights against the fixed control weight for
+    curvature and let weights the examples never feel drift (the evasive driver's ``danger``;
+    the measurements: README, "Continuous inverse optimal control").
+
     Args:
         state_features: Maps ``... x d_z`` reward inputs to ``... x F`` features.
         control_features: See :class:`IOCReward`.
@@ -124,6 +137,8 @@ class LinearReward(IOCReward):
         weight_prior_std: When given, a Gaussian prior ``N(0, std^2)`` on each state weight
             (in units of the control cost); none by default.
     """
+
+    scale_prior_mean = 1000.0
 
     def __init__(
         self,
@@ -207,22 +222,23 @@ class GPReward(IOCReward):
     ``K = L L^T``, which leaves the optimum where it is and conditions L-BFGS far better), an ARD squared-exponential
     kernel ``beta exp(-1/2 (z - z')^T Lambda (z - z'))`` whose off-diagonal entries in ``K`` are
     damped by ``exp(-1/2 noise tr(Lambda))`` (the small fixed noise term of GPIRL), and the log
-    prior ``-1/2 y^T K^-1 y / value_std^2 - 1/2 log|K| - 1/2 ||K^-1||_F^2 - sum_i log(ard_weight lambda_i + 1)``
-    (the GP term, the penalty against high partial correlation between inducing points, and the
-    sparsity prior on the inverse squared lengthscales ``lambda_i``).
+    prior ``-1/2 y^T K^-1 y / value_std^2 - 1/2 log|K| - correlation_weight/2 ||K^-1||_F^2 -
+    sum_i log(ard_weight lambda_i + 1)`` (the GP term, GPIRL's penalty against high partial
+    correlation between inducing points, off by default, and the sparsity prior on the inverse
+    squared lengthscales ``lambda_i``).
 
     The GP term is tightened by ``value_std`` because nothing else bounds the reward where the
-    examples leave it free. With the scale profiled out (:class:`~rewardgp.irl.ioc.fit.Profile`)
-    the stationarity term ``s* q / 2`` pins the reward's gradient along the examples, but ``1/2 log|-H|`` rewards
-    curvature at every example state: wherever an example rests (a locally optimal path
-    stopped on the plane's flat ground) a concave bump raises it by ``O(T)`` nats, and with
-    ``value_std = 1`` the GP term charges such a bump well under one. The fit then grows
-    spurious peaks and shrinks the lengthscales (on the plane, 16 locally optimal examples,
-    seeds 0-3: relative test loss 0.44, 4.37, 0.94, 0.40, not converged after 500 iterations,
-    and worse after 3000). The gradient constraints are weighted by ``s*`` (thousands for
-    noiseless examples) and hold against the tighter prior: ``value_std = 0.03`` gave 0.22,
-    0.64, 0.12, 0.29, converged. (Putting the GP term on the unnormalised ``s* y`` instead is
-    the same with ``value_std = 1 / s*``, which collapses the reward.)
+    examples leave it free: ``1/2 log|-H|`` rewards curvature wherever an example rests (a
+    locally optimal path stopped on the plane's flat ground), and at ``value_std = 1`` the fit
+    grows spurious peaks there. ``value_std = 0.1`` leaves the plane's true reward (values up to
+    0.375 in units of its control cost) within four standard deviations; the earlier 0.03 put
+    it at twelve, and the fit shrank every bump. GPIRL's ``||K^-1||_F^2`` grows with the number
+    and density of the inducing inputs: with 64 on the plane it held the lengthscales at
+    0.6-0.85 against the reward's own 1.0 (moving them there cost hundreds of nats), so the
+    reward could not reach from the examples to the pits they feel from two widths away; off,
+    they come out at 1.1-1.6. The measurements are in the README ("Continuous inverse
+    optimal control"). (Putting the GP term on the unnormalised ``s* y`` instead is the same
+    with ``value_std = 1 / s*``, which collapses the reward.)
 
     The kernel and the last two prior terms are GPIRL's (:class:`rewardgp.models.kernels.GPIRLKernel`,
     over :func:`rewardgp.models.squared_exponential`); its raw (unconstrained) parameters are
@@ -255,6 +271,8 @@ class GPReward(IOCReward):
             larger ``beta`` without end; learned, it kept growing with the iterations and the
             learned reward overfitted the examples (on the plane, 16 examples: relative test
             loss 0.47 after 1500 iterations against 0.07 with ``beta`` fixed).
+        correlation_weight: The weight of GPIRL's ``||K^-1||_F^2`` penalty (0: off, see above;
+            1: GPIRL's).
     """
 
     def __init__(
@@ -270,8 +288,9 @@ class GPReward(IOCReward):
         noise: float = 1e-2,
         ard_weight: float = 0.1,
         init_scale: float = 0.0,
-        value_std: float = 0.03,
+        value_std: float = 0.1,
         learn_outputscale: bool = False,
+        correlation_weight: float = 0.0,
     ) -> None:
         inducing = as_tensor("inducing", inducing, ndim=2)
         check_finite("inducing", inducing)
@@ -290,6 +309,9 @@ class GPReward(IOCReward):
         self.init_scale = init_scale
         self.value_std = value_std
         self.learn_outputscale = learn_outputscale
+        if not correlation_weight >= 0:
+            raise ValueError(f"correlation_weight must be >= 0; got {correlation_weight}")
+        self.correlation_weight = float(correlation_weight)
 
     @classmethod
     def for_task(
@@ -407,4 +429,8 @@ class GPReward(IOCReward):
         half_log_det = torch.log(torch.diagonal(L)).sum()
         # y^T K^-1 y = v^T v in the whitened coordinates.
         gp = -0.5 * (v * v).sum() / self.value_std**2 - half_log_det
-        return gp + self.kernel.log_prior(K_inv, self._raw(params))
+        raw = self._raw(params)
+        if self.correlation_weight == 1.0:
+            return gp + self.kernel.log_prior(K_inv, raw)
+        sparsity = -torch.log1p(self.kernel.ard_weight * self.kernel.inverse_widths(raw)).sum()
+        return gp - 0.5 * self.correlation_weight * (K_inv * K_inv).sum() + sparsity
