@@ -246,6 +246,18 @@ class Comparison:
         )
 
 
+def comparison_code(value: Any, *, query_id: Any = None) -> float:
+    """``value`` as a comparison's answer code (1, -1, 0, or ``nan``: skipped), or a ``ValueError`` saying why not."""
+    where = "" if query_id is None else f" for query {query_id}"
+    ok = isinstance(value, int | float) and not isinstance(value, bool)
+    if not ok or not (math.isnan(value) or value in COMPARISON_ANSWERS):
+        raise ValueError(
+            "a comparison's answer must be 1 (first better), -1 (second better), 0 (about equal) or nan "
+            f"(skipped); got {value!r}{where}"
+        )
+    return float(value)
+
+
 def _check_outcome(name: str, outcome: object) -> None:
     if not isinstance(outcome, tuple) or not outcome or not all(_is_number(v) and math.isfinite(v) for v in outcome):
         raise ValueError(f"field {name!r}: must be one or more finite numbers; got {outcome!r}")

@@ -20,6 +20,7 @@ transaction (all or nothing), after verifying every checksum the old version has
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import math
 import operator
@@ -27,6 +28,8 @@ import sqlite3
 import struct
 from collections.abc import Iterable, Sequence
 from typing import Any
+
+import torch
 
 SCHEMA_VERSION = 3
 
@@ -150,6 +153,29 @@ KEYS = {
 #: The tables a store of any version has (``comparisons`` came with version 3).
 TABLES_OF_EVERY_VERSION = ("meta", "rollouts", "renderings", "queries", "ratings")
 _GENERATED = {"queries": "query_id", "ratings": "rating_id", "comparisons": "comparison_id"}  # AUTOINCREMENT
+
+
+# ---------------------------------------------------------------------- values
+def nan_to_none(x: float | None) -> float | None:
+    """A REAL column's value: ``NULL`` for ``nan`` (skipped, not nominated)."""
+    return None if x is None or math.isnan(float(x)) else float(x)
+
+
+def none_to_nan(x: float | None) -> float:
+    """A REAL column's value read back: ``nan`` for ``NULL``."""
+    return math.nan if x is None else float(x)
+
+
+def state_bytes(state: Any) -> bytes:
+    """A rater's ``state_dict()`` as a blob (``torch.save``: tensors and plain values)."""
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    return buffer.getvalue()
+
+
+def state_from_bytes(data: bytes) -> Any:
+    """The state a :func:`state_bytes` blob holds, loaded without running code (``weights_only``)."""
+    return torch.load(io.BytesIO(data), weights_only=True)
 
 
 # ---------------------------------------------------------------------- checksums

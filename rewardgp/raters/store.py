@@ -1,4 +1,4 @@
-"""The rating store: every outcome, rendering and rating of a run in one SQLite file.
+"""The rating store: every outcome, rendering, rating and comparison of a run in one SQLite file.
 
 A person's ratings are the scarcest thing an active-reward-learning run has (Daniel et al.
 2014: a few dozen answers train the reward model), so they are written down before the
@@ -25,8 +25,10 @@ table definitions one (meta ``schema_checksum``); each time the store is opened 
 checked, with SQLite's ``PRAGMA integrity_check``: a file changed in place is refused with
 :class:`StoreCorruptError` naming the rows affected, and an empty, a foreign or a non-SQLite
 file with :class:`NotAStoreError`. A new store is built beside its path and linked into place
-whole, so a store file is never empty. A store of schema version 1 (no checksums, WAL
-journal) is migrated when opened.
+whole, so a store file is never empty. A store of an earlier schema version (1: no
+checksums, WAL journal; 2: no comparisons) is copied beside itself
+(``ratings.sqlite.schema-2.bak``) and migrated in place when opened, after its own checksums
+verify (:mod:`rewardgp.raters.schema`).
 
 Tables:
 
@@ -34,12 +36,16 @@ Tables:
 - ``rollouts``: every executed rollout: id, iteration, outcome features, context, parameters
   and the path a render needs (``float64`` blob, for the via-point task the joint angles).
 - ``renderings``: the file of each rollout's animation, where one was made for a rater.
-- ``queries``: each question: the rollout, the iteration, why it was asked (``initial``,
-  ``query``, ``all``), the acquisition value and ``sigma/sigma_n`` when it was nominated, when
-  it was asked, and whether it is ``open``, ``answered`` or ``skipped``. A rollout is asked at
-  most once (``UNIQUE``).
-- ``ratings``: one answer per query: the value (``NULL`` when skipped), who gave it, when,
-  and the programmed rater's state after it.
+- ``queries``: each question: the rollout (of a comparison, the first and the
+  ``second_rollout_id``), the iteration, why it was asked (``initial``, ``query``, ``all``), the
+  acquisition value and ``sigma/sigma_n`` when it was nominated, when it was asked, and
+  whether it is ``open``, ``answered`` or ``skipped``. A rollout is rated at most once, a pair
+  compared at most once per iteration (unique indexes).
+- ``ratings``: one answer per rating question: the value (``NULL`` when skipped), who gave
+  it, when, and the programmed rater's state after it.
+- ``comparisons``: one answer per comparison question: 1 (first better), -1 (second better),
+  0 (about equal) or ``NULL`` (skipped), who gave it, when, and the rater's state after it
+  (:mod:`rewardgp.raters.store_comparisons`).
 
 :meth:`RatingStore.training_data` gives the ``(outcomes, ratings)`` a
 :class:`~rewardgp.models.RewardGP` is trained on.
@@ -47,7 +53,6 @@ Tables:
 
 from __future__ import annotations
 
-import io
 import json
 import math
 import os
@@ -63,73 +68,23 @@ import torch
 from torch import Tensor
 
 from rewardgp.raters import schema
-from rewardgp.raters.feedback import COMPARISON_ANSWERS, KINDS, Comparison, Query, Rating
+from rewardgp.raters.feedback import KINDS, Comparison, Query, Rating
 from rewardgp.raters.schema import COLUMNS, KEYS, SCHEMA_VERSION, checksum_holds, insert, typed_select
+from rewardgp.raters.schema import nan_to_none as _nan_to_none
+from rewardgp.raters.schema import none_to_nan as _none_to_nan
+from rewardgp.raters.schema import state_bytes as _state_bytes
+from rewardgp.raters.schema import state_from_bytes as _state_from_bytes
+from rewardgp.raters.store_comparisons import ComparisonTable
+from rewardgp.raters.store_errors import NotAStoreError, QueryClosedError, StoreCorruptError, StoreMismatchError
 from rewardgp.tasks.base import Rollouts
 
 _SQLITE_HEADER = b"SQLite format 3\x00"
-
-
-class StoreMismatchError(ValueError):
-    """The store does not agree with the run that opened it (another run, or a diverged one)."""
-
-
-class StoreCorruptError(ValueError):
-    """The store's file was changed in place: rows fail their checksum, or SQLite finds it damaged.
-
-    Attributes:
-        rows: For each table with rows that fail their checksum, their keys (empty when SQLite
-            itself reports the damage).
-    """
-
-    def __init__(self, message: str, *, rows: dict[str, list[Any]] | None = None) -> None:
-        super().__init__(message)
-        self.rows = rows or {}
-
-
-class NotAStoreError(ValueError):
-    """The file is not a rating store: empty, not an SQLite database, or one without the store's tables."""
-
-
-class QueryClosedError(ValueError):
-    """An answer to a query that is not open: unknown, already answered, or skipped."""
-
-
-def _nan_to_none(x: float | None) -> float | None:
-    return None if x is None or math.isnan(float(x)) else float(x)
-
-
-def _none_to_nan(x: float | None) -> float:
-    return math.nan if x is None else float(x)
-
-
-def comparison_code(value: Any, *, query_id: Any = None) -> float:
-    """``value`` as a comparison's answer code (1, -1, 0, or ``nan``: skipped), or a ``ValueError``."""
-    where = "" if query_id is None else f" for query {query_id}"
-    ok = isinstance(value, int | float) and not isinstance(value, bool)
-    if not ok or not (math.isnan(value) or value in COMPARISON_ANSWERS):
-        raise ValueError(
-            "a comparison's answer must be 1 (first better), -1 (second better), 0 (about equal) or nan "
-            f"(skipped); got {value!r}{where}"
-        )
-    return float(value)
 
 
 def _floats(t: Tensor) -> str:
     return json.dumps([float(v) for v in t.detach().cpu().double().reshape(-1).tolist()])
 
 
-def _state_bytes(state: Any) -> bytes:
-    buffer = io.BytesIO()
-    torch.save(state, buffer)
-    return buffer.getvalue()
-
-
-def _state_from_bytes(data: bytes) -> Any:
-    return torch.load(io.BytesIO(data), weights_only=True)
-
-
-# ---------------------------------------------------------------------- opening
 def _connect(path: Path) -> sqlite3.Connection:
     conn = sqlite3.connect(path, check_same_thread=False, isolation_level=None, timeout=30.0)
     try:
@@ -191,7 +146,7 @@ def _check_file(path: Path) -> None:
         )
 
 
-class RatingStore:
+class RatingStore(ComparisonTable):
     """The SQLite file of one run's outcomes, renderings, questions and ratings.
 
     Thread-safe (one connection behind a lock), so that a web rater's request handlers can
@@ -201,8 +156,9 @@ class RatingStore:
     not begun, and the file alone holds every finished one.
 
     Opening checks the whole file: SQLite's integrity check and every row's checksum, in one
-    pass over each table. A store of schema version 1 is migrated (checksums added, WAL
-    journal given up), which needs it not to be open in another process.
+    pass over each table. A store of schema version 1 or 2 is backed up beside itself and
+    migrated (checksums added, WAL journal given up; the comparison table added), which needs
+    it not to be open in another process. Comparisons: :class:`ComparisonTable`'s methods.
 
     Args:
         path: The database file (created with its folder if missing), conventionally
@@ -215,6 +171,10 @@ class RatingStore:
         StoreCorruptError: If rows fail their checksum (naming them) or SQLite finds the file
             damaged.
         StoreMismatchError: If the store has a schema version this rewardgp does not read.
+
+    Attributes:
+        migrated_from: The schema version it was migrated from on this opening, or ``None``.
+        migration_backup: The copy made before migrating it (on this opening), or ``None``.
     """
 
     def __init__(self, path: str | Path) -> None:
@@ -821,216 +781,7 @@ class RatingStore:
                     "that the checkpoint lacks: the checkpoint does not belong to this store"
                 )
 
-    # ------------------------------------------------------------------ comparisons
-    def open_comparison(
-        self,
-        first_id: int,
-        second_id: int,
-        *,
-        iteration: int,
-        kind: str,
-        acquisition_value: float = math.nan,
-        ratio: float = math.nan,
-    ) -> Query:
-        """The question "which of ``first_id`` and ``second_id`` is better?" of this iteration: opened now,
-        or the one asked before (a resumed run).
-
-        A pair is asked at most once per iteration, in its order (``(a, b)`` and ``(b, a)``
-        are two questions: they are shown differently).
-
-        Raises:
-            ValueError: If ``kind`` is unknown or the two ids are the same.
-            StoreMismatchError: If a rollout is unknown to the store, or the pair was asked
-                about in this iteration for another reason.
-        """
-        first_id, second_id, iteration = int(first_id), int(second_id), int(iteration)
-        if kind not in KINDS:
-            raise ValueError(f"kind must be one of {KINDS}; got {kind!r}")
-        if first_id == second_id:
-            raise ValueError(f"a comparison needs two different rollouts; got {first_id} twice")
-        find = "SELECT * FROM queries WHERE iteration = ? AND rollout_id = ? AND second_rollout_id = ?"
-        with self._transaction() as c:
-            for rid in (first_id, second_id):
-                if c.execute("SELECT 1 FROM rollouts WHERE rollout_id = ?", (rid,)).fetchone() is None:
-                    raise StoreMismatchError(f"rollout {rid} was never recorded in {self.path}; record it first")
-            row = c.execute(find, (iteration, first_id, second_id)).fetchone()
-            if row is None:
-                question = {
-                    "rollout_id": first_id,
-                    "second_rollout_id": second_id,
-                    "iteration": iteration,
-                    "kind": kind,
-                    "acquisition_value": _nan_to_none(acquisition_value),
-                    "ratio": _nan_to_none(ratio),
-                    "asked": time.time(),
-                    "status": "open",
-                }
-                insert(c, "queries", question)
-                row = c.execute(find, (iteration, first_id, second_id)).fetchone()
-            elif row["kind"] != kind:
-                raise StoreMismatchError(
-                    f"rollouts {first_id} and {second_id} were compared in iteration {iteration} ({row['kind']!r}); "
-                    f"the run now asks ({kind!r}): the run diverged from its store"
-                )
-        return self._query_from_row(row)
-
-    def answer_comparison(self, query_id: int, answer: float, *, rater: str, rater_state: Any = None) -> Comparison:
-        """Commit the answer to an open comparison question; durable on return.
-
-        Args:
-            query_id: The question.
-            answer: :data:`~rewardgp.raters.feedback.FIRST_BETTER` (1),
-                :data:`~rewardgp.raters.feedback.SECOND_BETTER` (-1),
-                :data:`~rewardgp.raters.feedback.ABOUT_EQUAL` (0), or ``nan`` (skipped).
-            rater: Who answered.
-            rater_state: The rater's ``state_dict()`` after the answer, or ``None``.
-
-        Raises:
-            QueryClosedError: If the question is unknown, already answered or skipped.
-            ValueError: If ``answer`` is not one of the codes, or the question asks for a rating;
-                nothing is changed.
-        """
-        return self.answer_comparisons([(query_id, answer)], rater=rater, rater_state=rater_state)[0]
-
-    def answer_comparisons(
-        self, answers: Sequence[tuple[int, float]], *, rater: str, rater_state: Any = None
-    ) -> list[Comparison]:
-        """Commit several comparison answers in one transaction (all or none); see :meth:`answer_comparison`."""
-        checked = [(int(query_id), comparison_code(value, query_id=query_id)) for query_id, value in answers]
-        state = None if rater_state is None else _state_bytes(rater_state)
-        now = time.time()
-        with self._transaction() as c:
-            for query_id, value in checked:
-                row = c.execute(
-                    "SELECT rollout_id, second_rollout_id, status FROM queries WHERE query_id = ?", (query_id,)
-                ).fetchone()
-                if row is None:
-                    raise QueryClosedError(f"there is no question {query_id}")
-                if row["status"] != "open":
-                    raise QueryClosedError(f"question {query_id} is closed (already {row['status']}); nothing changed")
-                if row["second_rollout_id"] is None:
-                    raise ValueError(
-                        f"question {query_id} asks to rate one rollout, not to compare two: answer it with "
-                        "answer (a rating); nothing changed"
-                    )
-                skipped = math.isnan(value)
-                self._update(c, "queries", query_id, {"status": "skipped" if skipped else "answered"})
-                answer = {
-                    "query_id": query_id,
-                    "first_id": row["rollout_id"],
-                    "second_id": row["second_rollout_id"],
-                    "answer": None if skipped else value,
-                    "rater": rater,
-                    "time": now,
-                    "rater_state": state,
-                }
-                insert(c, "comparisons", answer)
-        return [self.comparison(q) for q, _ in checked]
-
-    _COMPARISON_SQL = (
-        "SELECT c.query_id, c.first_id, c.second_id, q.iteration, q.kind, c.answer, c.rater, c.time,"
-        " a.outcome, b.outcome, q.acquisition_value, q.ratio"
-        " FROM comparisons c JOIN queries q ON q.query_id = c.query_id"
-        " JOIN rollouts a ON a.rollout_id = c.first_id JOIN rollouts b ON b.rollout_id = c.second_id"
-    )
-
-    @staticmethod
-    def _comparison_from_row(row: sqlite3.Row) -> Comparison:
-        return Comparison(
-            query_id=row[0],
-            first_id=row[1],
-            second_id=row[2],
-            iteration=row[3],
-            kind=row[4],
-            answer=_none_to_nan(row[5]),
-            rater=row[6],
-            time=row[7],
-            first_outcome=tuple(json.loads(row[8])),
-            second_outcome=tuple(json.loads(row[9])),
-            acquisition_value=_none_to_nan(row[10]),
-            ratio=_none_to_nan(row[11]),
-        )
-
-    def comparison(self, query_id: int) -> Comparison | None:
-        """The answer to comparison question ``query_id``, or ``None`` while it is open (or unknown)."""
-        rows = self._read(self._COMPARISON_SQL + " WHERE c.query_id = ?", (int(query_id),))
-        return self._comparison_from_row(rows[0]) if rows else None
-
-    def comparisons(self) -> list[Comparison]:
-        """Every answer to a comparison question, in the order answered (skipped ones with ``nan``)."""
-        return [self._comparison_from_row(r) for r in self._read(self._COMPARISON_SQL + " ORDER BY c.comparison_id")]
-
-    def comparison_data(self) -> tuple[Tensor, Tensor, Tensor]:
-        """``(first outcomes m x d, second outcomes m x d, answers m)``, float64, of every answered
-        (not skipped) comparison, in the order answered; answers are the codes 1, -1, 0."""
-        answered = [c for c in self.comparisons() if not c.skipped]
-        if not answered:
-            empty = torch.empty(0, 0, dtype=torch.float64)
-            return empty, empty.clone(), torch.empty(0, dtype=torch.float64)
-        return (
-            torch.tensor([c.first_outcome for c in answered], dtype=torch.float64),
-            torch.tensor([c.second_outcome for c in answered], dtype=torch.float64),
-            torch.tensor([c.answer for c in answered], dtype=torch.float64),
-        )
-
     # ------------------------------------------------------------------ answers from elsewhere
-    def _record_comparison(self, c: sqlite3.Connection, r: Comparison, origin: str, dimension: int) -> int:
-        """Record one comparison of :meth:`record_answers` in its transaction; 1 if it was new, else 0."""
-        for name, rid, outcome in (
-            ("first_outcome", r.first_id, r.first_outcome),
-            ("second_outcome", r.second_id, r.second_outcome),
-        ):
-            if len(outcome) != dimension:
-                raise ValueError(
-                    f"{origin}, field {name!r}: {len(outcome)} features, but the outcomes in {self.path} "
-                    f"have {dimension}; nothing was changed"
-                )
-            old = c.execute("SELECT outcome FROM rollouts WHERE rollout_id = ?", (rid,)).fetchone()
-            if old is None:
-                row = {"rollout_id": rid, "iteration": r.iteration, "outcome": json.dumps(list(outcome))}
-                insert(c, "rollouts", row)
-            elif tuple(json.loads(old[0])) != tuple(float(v) for v in outcome):
-                raise ValueError(
-                    f"{origin}, field {name!r}: rollout {rid} has another outcome in the store "
-                    f"{self.path}; nothing was changed"
-                )
-        q = c.execute(
-            "SELECT q.query_id, q.status, c.answer FROM queries q LEFT JOIN comparisons c"
-            " ON c.query_id = q.query_id WHERE q.iteration = ? AND q.rollout_id = ? AND q.second_rollout_id = ?",
-            (r.iteration, r.first_id, r.second_id),
-        ).fetchone()
-        if q is not None:
-            same = q["status"] != "open" and ((q["answer"] is None and r.skipped) or q["answer"] == r.answer)
-            if not same:
-                stored = "open" if q["status"] == "open" else _none_to_nan(q["answer"])
-                raise ValueError(
-                    f"{origin}, field 'answer': rollouts {r.first_id} and {r.second_id} (iteration "
-                    f"{r.iteration}) are compared {r.answer} here but {stored} in the store {self.path}; "
-                    "nothing was changed"
-                )
-            return 0
-        question = {
-            "rollout_id": r.first_id,
-            "second_rollout_id": r.second_id,
-            "iteration": r.iteration,
-            "kind": r.kind,
-            "acquisition_value": _nan_to_none(r.acquisition_value),
-            "ratio": _nan_to_none(r.ratio),
-            "asked": r.time,
-            "status": "skipped" if r.skipped else "answered",
-        }
-        query_id = insert(c, "queries", question)
-        answer = {
-            "query_id": query_id,
-            "first_id": r.first_id,
-            "second_id": r.second_id,
-            "answer": r.answer,
-            "rater": r.rater,
-            "time": r.time,
-        }
-        insert(c, "comparisons", answer)
-        return 1
-
     def record_answers(self, answers: Sequence[Rating | Comparison], *, origins: Sequence[str] | None = None) -> int:
         """Record answers given elsewhere (another store's export) with their rollouts' outcomes.
 
