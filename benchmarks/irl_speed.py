@@ -218,6 +218,29 @@ serve(finite, extras)
 )
 
 
+# One GPIRL fit (issue 16's fit times), on request (--gpirl).
+GPIRL_FIT = r"""
+import json, time
+import torch
+torch.set_num_threads(1)
+from rewardgp.irl.demonstrations import sample_demonstrations
+from rewardgp.irl.gpirl import gpirl
+from rewardgp.irl.metrics import expected_value_difference
+from rewardgp.irl.soft_vi import soft_value_iteration
+from rewardgp.tasks.objectworld import objectworld
+g = torch.Generator().manual_seed(0)
+world = objectworld(32, generator=g)
+expert = soft_value_iteration(world.mdp, world.reward).policy
+demos = sample_demonstrations(world.mdp, expert, num_trajectories=16, horizon=8, generator=g)
+start, cpu = time.perf_counter(), time.process_time()
+result = gpirl(world.mdp, world.features, demos, generator=g)
+seconds, cpu = time.perf_counter() - start, time.process_time() - cpu
+print(json.dumps({"seconds": seconds, "cpu_seconds": cpu, "inducing": int(result.inducing_states.numel()),
+                  "evaluations": result.optimization.evaluations,
+                  "evd": float(expected_value_difference(world.mdp, world.reward, result.reward))}))
+"""
+
+
 class Worker:
     """A worker process answering ``run K``, ``extras`` and ``stop`` with one JSON line each."""
 
@@ -292,6 +315,7 @@ def main() -> None:
     parser.add_argument("--sizes", type=int, nargs="+", default=[1024, 4096, 16384, 65536])
     parser.add_argument("--repeats", type=int, default=5, help="imitation's runs per size (interleaved with ours)")
     parser.add_argument("--our-repeats", type=int, default=5, help="our runs after each of imitation's")
+    parser.add_argument("--gpirl", action=argparse.BooleanOptionalAction, default=False, help="also time one GPIRL fit")
     args = parser.parse_args()
     set_threads(1)
     has_peer = PEER_PATH.is_dir()
@@ -429,6 +453,22 @@ def main() -> None:
             f"  {states:>7} states (computed only): MDP {model['mdp'] / 1e9:.2f} GB, pass {model['pass'] / 1e9:.2f} GB, "
             f"with gradient {(model['mdp'] + model['gradient']) / 1e9:.1f} GB in all"
         )
+    if args.gpirl:
+        done = subprocess.run(
+            [sys.executable, "-c", GPIRL_FIT],
+            check=True,
+            capture_output=True,
+            text=True,
+            cwd=ROOT,
+            env={**os.environ, **ONE_THREAD, "PYTHONPATH": str(ROOT)},
+        )
+        fit = json.loads(done.stdout.strip().splitlines()[-1])
+        say(
+            f"GPIRL fit, objectworld 32 x 32, 16 demonstrations of 8 steps, seed 0: {fit['seconds']:.1f} s wall, "
+            f"{fit['cpu_seconds']:.1f} s CPU ({fit['inducing']} inducing states, {fit['evaluations']} objective "
+            f"evaluations), EVD {fit['evd']:.3f}"
+        )
+        rows.append({"gpirl_fit": fit})
     say("load average (1, 5, 15 min) at the end: " + ", ".join(f"{x:.2f}" for x in os.getloadavg()))
     (ROOT / "benchmarks" / "results").mkdir(exist_ok=True)
     payload = {"machine": machine_text(), "bandwidth": {"start": curve_start, "end": curve_end}, "rows": rows}
