@@ -6,6 +6,7 @@
     python -m trainers.active_reward run_dir=runs/x resume=true  # continue a stopped run
     python -m trainers.active_reward rater=web iterations=20     # rate it yourself in a browser
     python -m trainers.active_reward task=mypkg.tasks:PointTask  # your own task (or rater=, model=, acquisition=)
+    python -m trainers.active_reward feedback=mixed              # ask comparisons too, as each is worth its effort
     python -m trainers.active_reward --help                      # every key, its meaning and allowed values
 
 The configuration is the library's :class:`rewardgp.experiments.active.ActiveExperiment`
@@ -17,18 +18,30 @@ from __future__ import annotations
 
 from typing import Any
 
-from rewardgp.active import MODES
-from rewardgp.experiments.active import ActiveExperiment, ActiveSummary, run
+from rewardgp.active import FEEDBACKS, LIKELIHOODS, MODES, ActiveConfig
+from rewardgp.experiments.active import ActiveExperiment, ActiveSummary, feedback_suffix, run
 from rewardgp.experiments.registry import RATERS, TASKS
 from trainers._app import hydra_main
 
 #: Hydra's run directory template (the library's default, with interpolations of the swept keys).
 DEFAULTS = {
     "run_dir": "runs/active_reward/${rewardgp_task:${task},${env_id}}_${rewardgp_label:${mode},${acquisition}}"
-    "_l${threshold}_s${seed}${rewardgp_outcomes:${outcomes}}"
+    "_l${threshold}_s${seed}${rewardgp_outcomes:${outcomes}}${rewardgp_feedback:${feedback},${likelihood}}"
 }
 #: What REWARDGP_SMOKE=1 changes: a few short iterations (the README's commands run so in the tests).
 SMOKE = {"iterations": 2, "rollouts_per_iteration": 8, "eval_rollouts": 8, "plot_every": 1, "port": 0}
+
+
+def _register_feedback_resolver() -> None:
+    """``${rewardgp_feedback:FEEDBACK,LIKELIHOOD}``: the run directory's suffix for the feedback keys
+    (:func:`rewardgp.experiments.active.feedback_suffix`, empty at their defaults)."""
+    from omegaconf import OmegaConf
+
+    if not OmegaConf.has_resolver("rewardgp_feedback"):
+        OmegaConf.register_new_resolver(
+            "rewardgp_feedback",
+            lambda feedback, likelihood: feedback_suffix(ActiveConfig(feedback=feedback, likelihood=likelihood)),
+        )
 
 
 def main(config: ActiveExperiment) -> ActiveSummary:
@@ -50,7 +63,13 @@ def format_summary(summary: ActiveSummary, run_dir: str) -> str:
         f"{'initial policy':24}{f(summary.initial_true_return):>12}",
         f"{'final policy':24}{f(summary.true_return):>12}",
         f"{'oracle (true reward)':24}{f(summary.oracle_true_return):>12}",
-        f"gap closed: {f(summary.gap_closed)}   ratings asked: {summary.queries}"
+        f"gap closed: {f(summary.gap_closed)}   ratings asked: {summary.rating_queries}"
+        + (
+            f"   comparisons asked: {summary.comparison_queries}   effort: {summary.effort:g}"
+            if summary.comparison_queries
+            else ""
+        )
+        + f"   questions until 90 % of the gap: {summary.queries_to_90}"
         f"   ratings until 95 % of the gap: {summary.ratings_to_95}",
         f"TensorBoard: .venv/bin/tensorboard --logdir {run_dir}",
     ]
@@ -69,8 +88,11 @@ def _choices() -> dict[str, Any]:
         "model": (*MODELS.names(), "module:attribute"),
         "candidates": ("current", "all"),
         "covariance": ("diagonal", "full"),
+        "feedback": FEEDBACKS,
+        "likelihood": LIKELIHOODS,
     }
 
 
 if __name__ == "__main__":
+    _register_feedback_resolver()
     hydra_main("active_reward", ActiveExperiment, main, defaults=DEFAULTS, smoke=SMOKE, choices=_choices)

@@ -281,3 +281,40 @@ def test_feedback_keys_at_their_defaults_leave_the_binding_and_run_directory_as_
     assert default_run_dir(replace(BASE, feedback="comparisons", likelihood="gaussian")).endswith(
         "_s7_comparisons_gaussian"
     )
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["feedback=mixed"],
+        ["feedback=comparisons", "task=grasp", "rater_scale=[0,10]"],
+    ],
+)
+def test_the_trainer_asks_the_feedback_kinds_from_the_command_line(tmp_path, args):
+    """``python -m trainers.active_reward feedback=...`` in smoke mode: the summary says what was asked."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "REWARDGP_SMOKE": "1"}
+    run_dir = tmp_path / "run"
+    extra = ["rater_noise=0.2", "oracle=false", "progress=false", f"run_dir={run_dir}"]
+    done = subprocess.run(
+        [sys.executable, "-m", "trainers.active_reward", *args, *extra],
+        cwd=Path(__file__).parents[2],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=env,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["feedback"] == args[0].split("=")[1]
+    assert (
+        summary["comparison_queries"] > 0
+        and summary["queries"] == summary["rating_queries"] + summary["comparison_queries"]
+    )
+    if "task=grasp" in args:
+        assert summary["likelihood"] == "bounded" and summary["rating_queries"] == 0
+    assert "comparisons asked:" in done.stdout
