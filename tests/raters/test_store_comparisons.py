@@ -312,3 +312,39 @@ def test_a_schema_2_store_changed_in_place_is_not_migrated(tmp_path):
     with pytest.raises(StoreCorruptError, match="schema 2.*not migrated.*ratings rating_id 2") as err:
         RatingStore(path)
     assert err.value.rows == {"ratings": [2]} and _schema_version(path) == "2"  # left as it was
+
+
+def test_a_resumed_run_of_ratings_and_comparisons_gives_the_expert_s_uninterrupted_answers(tmp_path):
+    """Ratings, comparisons, ratings from one programmed expert: stopped after the comparisons and
+    resumed with a fresh expert, the store replays what was answered and the expert's stream goes
+    on, so the last ratings are those of a run that never stopped."""
+    from _toy import ToyTask
+
+    from rewardgp.raters.expert import ProgrammedExpert
+
+    batch = rollouts(6, seed=1)
+
+    def expert():
+        return ProgrammedExpert(ToyTask(), noise_std=0.3, tie_band=0.05, generator=torch.Generator().manual_seed(4))
+
+    def run(store, rater, *, stop_after_comparisons=False):
+        rated = ask_ratings(store, rater, batch[[0, 1]], rollout_ids=[0, 1], iteration=0, kind="initial")
+        compared = ask_comparisons(
+            store, rater, batch[[2, 3]], batch[[4, 5]], first_ids=[2, 3], second_ids=[4, 5], iteration=1, kind="query"
+        )
+        if stop_after_comparisons:
+            return rated, compared, None
+        return rated, compared, ask_ratings(store, rater, batch[[4, 5]], rollout_ids=[4, 5], iteration=1, kind="query")
+
+    with RatingStore(tmp_path / "whole.sqlite") as store:
+        store.record_rollouts(batch, rollout_ids=list(range(6)), iteration=0)
+        whole = run(store, expert())
+    with RatingStore(tmp_path / "stopped.sqlite") as store:
+        store.record_rollouts(batch, rollout_ids=list(range(6)), iteration=0)
+        run(store, expert(), stop_after_comparisons=True)
+    with RatingStore(tmp_path / "stopped.sqlite") as store:
+        resumed = run(store, expert())
+    for a, b in zip(whole, resumed, strict=True):
+        assert [(x.query_id, getattr(x, "value", None), getattr(x, "answer", None)) for x in a] == [
+            (x.query_id, getattr(x, "value", None), getattr(x, "answer", None)) for x in b
+        ]
