@@ -36,6 +36,7 @@ def newton(
     tolerance_grad: float = 1e-9,
     max_step: float | None = None,
     regularisation: float = 0.0,
+    final_step: bool = False,
 ) -> OptimizeResult:
     """Minimise ``b`` independent convex functions of ``d`` variables by damped Newton.
 
@@ -60,6 +61,10 @@ def newton(
             (Li, Fukushima, Qi and Yamashita 2004; Ueda and Yamashita 2010): the damping
             vanishes with the gradient, so the convergence stays quadratic, and far from the
             minimum, where ``H`` may be nearly singular, it bounds the step by about ``1 / c``.
+        final_step: On convergence, also take the Newton step already solved at the last
+            point, without evaluating where it lands: from a gradient ``g`` the next one is
+            about ``C |g|^2`` (quadratic convergence), so a loose ``tolerance_grad`` gives a
+            tight solution for one evaluation less. ``value`` stays the last evaluated one.
 
     Returns:
         An :class:`OptimizeResult` whose ``params["x"]`` is the ``b x d`` solution and whose
@@ -90,11 +95,12 @@ def newton(
             decrement = (g * newton_step).sum(-1)  # g^T H^{-1} g
             if gmax <= tolerance_grad:
                 reason, converged = f"gradient below tolerance ({gmax:.2e} <= {tolerance_grad:.0e})", True
-                break
-            if iterations >= _ROUNDING_CHECK and not bool(
-                ((g.abs().amax(-1) > tolerance_grad) & (decrement > flat)).any()
-            ):
+            elif iterations >= _ROUNDING_CHECK and not bool(((g_rows > tolerance_grad) & (decrement > flat)).any()):
                 reason, converged = "each problem's gradient below tolerance or its Newton decrement at rounding", True
+            if converged:
+                if final_step:
+                    x = x - newton_step
+                    reason += ", then one unevaluated Newton step"
                 break
             if iterations >= max_iter:
                 break

@@ -25,6 +25,9 @@ from rewardgp._checks import as_tensor, check_finite
 from rewardgp.optim import OptimizeResult, newton
 from rewardgp.policy.gaussian import LinearGaussianPolicy
 
+# Newton stops at a gradient of 1e-6 and takes one more, unevaluated, step: over 360 problems
+# (benchmarks/reps_speed.py's and random ones, epsilon 0.1-1) the gradient there was at most 3.3e-12.
+_TOLERANCE = 1e-6
 _REGULARISATION = 0.3  # of the Newton step; fewest iterations over a grid of problems and epsilons
 _MAX_STEP = 50.0  # of a Newton step in log eta or in a standardised alpha (a vanishing curvature)
 
@@ -296,13 +299,14 @@ def _solve(
     """Solve the independent duals of a ``b x n`` batch by Newton: the problem, ``x`` and the result."""
     with torch.no_grad():
         problem = _StandardDual(rewards.detach(), features, log_q, epsilon)
-        tolerance = max(1e-9, 100 * torch.finfo(rewards.dtype).eps)
+        tolerance = max(_TOLERANCE, 100 * torch.finfo(rewards.dtype).eps)
         result = newton(
             problem.derivatives,
             problem.start(),
             tolerance_grad=tolerance,
             max_step=_MAX_STEP,
             regularisation=_REGULARISATION,
+            final_step=True,
         )
     return problem, result.params["x"], result
 

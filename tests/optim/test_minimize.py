@@ -218,3 +218,14 @@ def test_newton_bad_input_is_refused():
         newton(derivatives, torch.zeros(1, 2), regularisation=-1.0)
     result = newton(lambda x: (x.sum(-1) * math.inf, x, derivatives(x)[2]), torch.ones(1, 2))
     assert not result.converged and "non-finite" in result.reason
+
+
+def test_newton_final_step_is_one_quadratic_step_further(generator):
+    _, derivatives = logsumexp_problem(generator)
+    x0 = torch.full((3, 2), 3.0, dtype=torch.float64)
+    loose = newton(derivatives, x0, tolerance_grad=1e-4)
+    polished = newton(derivatives, x0, tolerance_grad=1e-4, final_step=True)
+    assert polished.evaluations == loose.evaluations and "unevaluated" in polished.reason
+    g_loose = derivatives(loose.params["x"])[1].abs().max()
+    g_polished = derivatives(polished.params["x"])[1].abs().max()
+    assert g_polished < 10 * g_loose**2 and g_polished < 1e-7
