@@ -467,7 +467,7 @@ def coloured_render(rollouts, index, *, every):
 
 @pytest.fixture
 def comparing(tmp_path):
-    """A web rater rendering rollouts, and a learner thread waiting on three comparisons."""
+    """A web rater rendering rollouts, and a learner thread waiting on three comparisons, then a rating."""
     from rewardgp.raters.asker import ask_comparisons
 
     store = RatingStore(tmp_path / "ratings.sqlite")
@@ -487,6 +487,7 @@ def comparing(tmp_path):
             result["answers"] = ask_comparisons(
                 store, rater, batch[a], batch[b], first_ids=a, second_ids=b, iteration=0, kind="query"
             )
+            result["rating"] = ask(store, rater, batch[[0]], rollout_ids=[0], iteration=1, kind="query").item()
         except BaseException as err:
             result["error"] = err
 
@@ -544,6 +545,12 @@ def test_a_comparison_is_answered_left_right_or_equal_and_committed_first(compar
     assert request(rater, "POST", "/api/answer", {"query_id": third["query_id"], "skip": True})[1]["message"] == (
         "Skipped question 3."
     )
+    rating = open_question(rater, after=third["query_id"])  # then a rating: no second rollout
+    assert not rating["comparison"] and "second_media" not in rating and rating["media"] == "/media/4.gif"
+    status, reply, _ = request(rater, "POST", "/api/answer", {"query_id": 4, "answer": "left"})
+    assert status == 400 and "asks for a rating" in reply["error"]
+    assert request(rater, "GET", "/media/4-right.gif")[0] == 404
+    assert request(rater, "POST", "/api/answer", {"query_id": 4, "value": 3})[0] == 200
     thread.join(timeout=10)
     assert "error" not in result
     answers = [c.answer for c in result["answers"]]
@@ -592,5 +599,19 @@ def test_a_person_compares_side_by_side_in_chromium(comparing, chromium):
         else:
             driver.find_element(By.TAG_NAME, "body").send_keys(what)
         wait.until(lambda d, s=said: s in status.text)
+    # then a rating: the page shows the rating control again, one animation, no pair
+    form = driver.find_element(By.ID, "form")
+    wait.until(lambda d: form.get_attribute("data-query-id") == "4" and not form.get_attribute("hidden"))
+    assert driver.find_element(By.ID, "pair").get_attribute("hidden") and compare.get_attribute("hidden")
+    assert wait.until(lambda d: d.execute_script(colour, "animation"))[:3] == [220, 30, 30]
+    driver.find_element(By.TAG_NAME, "body").send_keys("2")  # a comparison's key does nothing to a rating
+    time.sleep(0.3)
+    assert driver.find_element(By.ID, "error").text == "" and store.query(4).status == "open"
+    value = driver.find_element(By.ID, "value")
+    value.clear()
+    value.send_keys("8")
+    driver.find_element(By.ID, "submit").click()
+    wait.until(lambda d: "Saved 8 for question 4." in status.text)
     thread.join(timeout=20)
     assert "error" not in result and [c.answer for c in store.comparisons()] == [1.0, -1.0, 0.0]
+    assert result["rating"] == 8.0 and [r.value for r in store.ratings()] == [8.0]
