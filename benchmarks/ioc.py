@@ -155,7 +155,7 @@ def line(row: dict) -> str:
 
 def plan(args: argparse.Namespace) -> list[tuple[str, dict[str, Any]]]:
     """The runs, interleaved seed by seed so that a stopped benchmark has every point's first seeds."""
-    seeds = SEEDS[: args.seeds]
+    seeds = [s for s in SEEDS[: args.seeds] if args.only_seeds is None or s in args.only_seeds]
     jobs: list[tuple[str, dict[str, Any]]] = []
     methods = [m for m in ("linear", "gp") if m in args.methods]
     for i, seed in enumerate(seeds):
@@ -316,6 +316,7 @@ def main() -> None:
     parser.add_argument("--arm-seeds", type=int, default=1)
     parser.add_argument("--driving-seeds", type=int, default=1)
     parser.add_argument("--methods", nargs="+", default=["linear", "gp"])
+    parser.add_argument("--only-seeds", type=int, nargs="+", help="of those, only these (to split a run)")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--report-only", action="store_true")
     args = parser.parse_args()
