@@ -15,8 +15,9 @@ Sections (run one or all):
   kernel on raw outcomes trained on ratings only, and with representation learning on the
   unrated library. Gap to the oracle closed (mean and worst seed), ratings asked, fit time
   per refit (wall and process CPU).
-- ``transfer``: the grasp reward learned on the box from raw outcomes starts learning on the
-  other objects with no new ratings, next to the same with hand features.
+- ``transfer``: the grasp reward learned on the box from raw outcomes (the deep kernel on
+  ratings only, chosen before any transfer ran) starts learning on the other objects with no
+  new ratings, next to the same with hand features, for the seeds whose box runs are finished.
 
 Usage: ``python -m benchmarks.raw_outcomes --section all --workers 2``. Runs are cached under
 ``runs/benchmarks/raw_outcomes`` (resumable); results go to
@@ -281,37 +282,58 @@ def loop_table(rows: list[dict[str, Any]]) -> tuple[str, dict[str, Any]]:
 # --------------------------------------------------------------------------- transfer
 
 
-def transfer_rows(args, loop: list[dict[str, Any]], source_key: str) -> list[dict[str, Any]]:
+#: The raw-outcome model whose box reward is transferred (chosen before any transfer ran).
+TRANSFER_SOURCE = "deep_raw"
+
+
+def source_model(key: str, seed: int) -> str | None:
+    """The saved box reward of the finished loop run ``key``, ``seed``, or ``None``."""
+    from rewardgp.logging import load_checkpoint
+
+    _, outcomes, _, _ = MODELS[key]
+    task = "grasp:box_medium"
+    tag = run_tag(f"{key}_{outcomes}", ActiveConfig(), noise=noise_of(task), reward_model=None)
+    run_dir = RUNS / task.replace(":", "_") / tag / f"seed{seed}"
+    path = run_dir / "reward_model.pt"
+    if not path.exists() or not (run_dir / "checkpoint.pt").exists():
+        return None
+    done = load_checkpoint(run_dir / "checkpoint.pt")["learner"]["iteration"] >= ITERATIONS[task]
+    return str(path) if done else None
+
+
+def transfer_rows(args, source_key: str = TRANSFER_SOURCE) -> list[dict[str, Any]]:
+    """Oracle, hand-feature and raw-outcome transfer runs on every target, for the seeds whose
+    two box rewards are saved (the others are skipped)."""
     base = ActiveConfig()
     zero = replace(base, max_queries_per_iteration=0)
-    sources = {
-        (r["key"], r["seed"]): r["model_path"] for r in loop if r["task"] == "grasp:box_medium" and r["model_path"]
-    }
     jobs = []
     for seed in args.seeds:
+        sources = {key: source_model(key, seed) for key in ("gp_features", source_key)}
+        if None in sources.values():
+            print(f"seed {seed}: no finished box runs to transfer from; skipped")
+            continue
         for obj in TARGET_OBJECTS:
             t = f"grasp:{obj}"
             jobs.append({"task": t, "key": "oracle", "seed": seed, "iterations": TRANSFER_ITERATIONS, "config": base})
-            for key in ("gp_features", source_key):
-                if (key, seed) in sources:
-                    jobs.append(
-                        {
-                            "task": t,
-                            "key": key,
-                            "seed": seed,
-                            "iterations": TRANSFER_ITERATIONS,
-                            "config": zero,
-                            "reward_model": sources[(key, seed)],
-                        }
-                    )
+            for key, path in sources.items():
+                jobs.append(
+                    {
+                        "task": t,
+                        "key": key,
+                        "seed": seed,
+                        "iterations": TRANSFER_ITERATIONS,
+                        "config": zero,
+                        "reward_model": path,
+                    }
+                )
     return _run_all(jobs, args.workers)
 
 
 def transfer_table(rows: list[dict[str, Any]], source_key: str, loop_payload: dict) -> tuple[str, dict]:
-    src = loop_payload["grasp:box_medium"]["rows"]
+    src = loop_payload.get("grasp:box_medium", {}).get("rows", {})
     lines = [
         f"Reward transfer from grasp:box_medium ({ITERATIONS['grasp:box_medium']} iterations of UCB), 0 new ratings, "
-        f"{TRANSFER_ITERATIONS} iterations on each target, seeds {', '.join(str(s) for s in SEEDS)}; source gap closed: "
+        f"{TRANSFER_ITERATIONS} iterations on each target, seeds {', '.join(sorted({str(r['seed']) for r in rows}))}; source gap closed: "
         + ", ".join(f"{MODELS[k][0]} {src[k]['gap_closed_mean']:.3f}" for k in ("gp_features", source_key) if k in src),
         f"{'target':16} {'learner':38} {'final quality':>16} {'gap closed':>11} {'worst':>7}",
     ]
@@ -456,19 +478,22 @@ def main() -> None:
                 )
         return
     sections = ["offline", "loop", "transfer"] if args.section == "all" else [args.section]
-    done: dict[str, tuple[str, Any]] = {}
     if "offline" in sections:
-        done["offline"] = section_offline(args)
-        write({"offline": done["offline"]})
-    if "loop" in sections or "transfer" in sections:
-        rows = loop_rows(args)
-        text, payload = loop_table(rows)
+        write({"offline": section_offline(args)})
+    payload = None
+    if "loop" in sections:
+        text, payload = loop_table(loop_rows(args))
         write({"loop": (text, {t: {k: {**v, "runs": None} for k, v in p["rows"].items()} for t, p in payload.items()})})
-        if "transfer" in sections:
-            grasp = payload["grasp:box_medium"]["rows"]
-            deep = [k for k in ("deep_raw", "deep_pretrained") if k in grasp]
-            source = max(deep, key=lambda k: grasp[k]["gap_closed_mean"])  # the better deep kernel on the box
-            write({"transfer": transfer_table(transfer_rows(args, rows, source), source, payload)})
+    if "transfer" in sections:
+        if payload is None:  # the box rows for the title, from the loop section's saved results
+            saved = (
+                json.loads((RESULTS / "raw_outcomes.json").read_text())
+                if (RESULTS / "raw_outcomes.json").exists()
+                else {}
+            )
+            payload = {t: {"rows": rows} for t, rows in saved.get("loop", {}).get("payload", {}).items()}
+        rows = transfer_rows(args)
+        write({"transfer": transfer_table(rows, TRANSFER_SOURCE, payload)})
 
 
 if __name__ == "__main__":
