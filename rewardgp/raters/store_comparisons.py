@@ -255,3 +255,41 @@ class ComparisonTable:
         }
         insert(c, "comparisons", answer)
         return 1
+
+    def verify_comparisons(self, comparisons: Sequence[Comparison], *, iteration: int) -> None:
+        """Check a checkpoint's comparisons against the store before a run resumes from it.
+
+        The comparisons' :meth:`~rewardgp.raters.store.RatingStore.verify_library`: each one
+        the checkpoint holds must be in the store (same iteration, pair and answer), and every
+        comparison the store answered before ``iteration`` must be in the checkpoint.
+
+        Args:
+            comparisons: The learner's comparisons (from its checkpoint).
+            iteration: The iteration the run resumes at (re-executed: its answers are replayed).
+
+        Raises:
+            StoreMismatchError: If they disagree (the store belongs to another run, or was
+                replaced or truncated).
+        """
+
+        def key(c: Comparison) -> tuple[int, int, int]:
+            return c.iteration, c.first_id, c.second_id
+
+        stored = {key(c): c for c in self.comparisons()}
+        held = set()
+        for c in comparisons:
+            hit = stored.get(key(c))
+            same = hit is not None and (hit.answer == c.answer or (hit.skipped and c.skipped))
+            if not same:
+                got = "nothing" if hit is None else f"{hit.answer}"
+                raise StoreMismatchError(
+                    f"the checkpoint compares rollouts {c.first_id} and {c.second_id} (iteration {c.iteration}) "
+                    f"{c.answer}, the store {self.path} has {got}: the store does not belong to this checkpoint"
+                )
+            held.add(key(c))
+        for k, c in stored.items():
+            if c.iteration < iteration and k not in held:
+                raise StoreMismatchError(
+                    f"the store {self.path} holds a comparison of rollouts {c.first_id} and {c.second_id} "
+                    f"(iteration {c.iteration}) that the checkpoint lacks: the checkpoint does not belong to this store"
+                )

@@ -348,3 +348,20 @@ def test_a_resumed_run_of_ratings_and_comparisons_gives_the_expert_s_uninterrupt
         assert [(x.query_id, getattr(x, "value", None), getattr(x, "answer", None)) for x in a] == [
             (x.query_id, getattr(x, "value", None), getattr(x, "answer", None)) for x in b
         ]
+
+
+def test_a_checkpoint_s_comparisons_are_checked_against_the_store(store):
+    import dataclasses
+
+    first = ask(store, Comparer(), [(0, 1), (2, 3)])
+    later = ask(store, Comparer(), [(1, 3)], iteration=1)
+    store.verify_comparisons(first, iteration=1)  # resuming at iteration 1: its answers are replayed
+    store.verify_comparisons([*first, *later], iteration=2)
+    with pytest.raises(StoreMismatchError, match="checkpoint lacks"):
+        store.verify_comparisons(first[:1], iteration=1)
+    flipped = dataclasses.replace(first[0], answer=-first[0].answer)
+    with pytest.raises(StoreMismatchError, match="does not belong to this checkpoint"):
+        store.verify_comparisons([flipped, first[1]], iteration=1)
+    elsewhere = dataclasses.replace(first[0], iteration=5)
+    with pytest.raises(StoreMismatchError, match="has nothing"):
+        store.verify_comparisons([*first, elsewhere], iteration=1)
