@@ -365,3 +365,62 @@ def test_a_checkpoint_s_comparisons_are_checked_against_the_store(store):
     elsewhere = dataclasses.replace(first[0], iteration=5)
     with pytest.raises(StoreMismatchError, match="has nothing"):
         store.verify_comparisons([*first, elsewhere], iteration=1)
+
+
+def test_a_malformed_comparison_in_a_file_is_refused_naming_line_and_field(store, tmp_path):
+    import csv
+    import json
+
+    ask_ratings(store, Comparer(), rollouts()[[0]], rollout_ids=[0], iteration=0, kind="initial")
+    ask(store, Comparer(), [(1, 2)])
+    csv_file = export_ratings(store, tmp_path / "a.csv")
+    rows = list(csv.reader(csv_file.open(newline="")))
+    header = rows[0]
+    assert (
+        header[-5:-3] == ["question", "second_rollout_id"] and rows[1][-5] == "rating" and rows[2][-5] == "comparison"
+    )
+
+    def edited(row, column, text):
+        out = [list(r) for r in rows]
+        out[row][header.index(column)] = text
+        path = tmp_path / f"edited_{len(list(tmp_path.glob('edited_*')))}.csv"
+        with path.open("w", newline="") as f:
+            csv.writer(f).writerows(out)
+        return path
+
+    for path, match in [
+        (edited(2, "second_rollout_id", "x"), "line 3, field 'second_rollout_id': must be an integer"),
+        (edited(2, "second_rollout_id", "1"), "line 3, field 'second_id': must differ from first_id"),
+        (edited(2, "value", "0.5"), "line 3, field 'answer': must be 1"),
+        (edited(2, "second_outcome_1", ""), "line 3, field 'second_outcome_1': must be a number"),
+        (edited(1, "second_rollout_id", "3"), "line 2, field 'second_rollout_id': must be empty on a rating's row"),
+        (edited(2, "question", "maybe"), "line 3, field 'question': must be one of"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            read_answers(path)
+    no_question = tmp_path / "no_question.csv"
+    with no_question.open("w", newline="") as f:
+        csv.writer(f).writerows(
+            [[c for c in r[: header.index("question")]] + r[header.index("question") + 1 :] for r in rows]
+        )
+    with pytest.raises(ValueError, match="line 1, field 'second_outcome': a file with comparisons has the columns"):
+        read_answers(no_question)
+
+    lines = export_ratings(store, tmp_path / "a.jsonl").read_text().splitlines()
+    record = json.loads(lines[1])
+    assert record["question"] == "comparison" and (record["first_id"], record["second_id"]) == (1, 2)
+    for change, match in [
+        ({"second_outcome": None}, "line 2, field 'second_outcome': must be a list of numbers"),
+        ({"answer": True}, "line 2, field 'answer': must be a number or null"),
+        ({"second_id": 1.0}, "line 2, field 'second_id': must be an integer"),
+        ({"question": "poll"}, "line 2, field 'question': must be one of"),
+        ({"second_outcome": [0.0]}, "line 2, field 'second_outcome': must have as many features"),
+    ]:
+        bad = tmp_path / "bad.jsonl"
+        bad.write_text(lines[0] + "\n" + json.dumps({**record, **change}) + "\n")
+        with pytest.raises(ValueError, match=match):
+            read_answers(bad)
+    missing = {k: v for k, v in record.items() if k != "first_outcome"}
+    bad.write_text(json.dumps(missing) + "\n")
+    with pytest.raises(ValueError, match="line 1, field 'first_outcome': missing"):
+        read_answers(bad)
