@@ -185,7 +185,7 @@ def ask_comparisons(
         iteration: The learner's iteration.
         kind: ``"initial"``, ``"query"`` or ``"all"``.
         acquisition_value: The acquisition value of a nominated pair, else ``nan``.
-        ratio: The posterior standard deviation of ``f(first) - f(second)`` over the noise's, else ``nan``.
+        ratio: The lambda rule's ratio for a nominated pair, else ``nan``.
 
     Returns:
         The ``n`` answers as committed (``answer`` 1, -1, 0, or ``nan`` = skipped), read back from the store.

@@ -166,8 +166,8 @@ class Comparison:
         first_outcome: ``d`` outcome features of the first rollout.
         second_outcome: ``d`` outcome features of the second rollout.
         acquisition_value: The acquisition value of the pair when it was nominated, else ``nan``.
-        ratio: The posterior standard deviation of ``f(first) - f(second)`` over the noise's
-            when it was nominated, else ``nan``.
+        ratio: The lambda rule's ratio (the learner's uncertainty about the asked quantity
+            over the noise) when it was nominated, else ``nan``.
     """
 
     query_id: int | None
