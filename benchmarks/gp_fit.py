@@ -92,29 +92,25 @@ def main() -> None:
     set_threads(args.threads)
     lines = [
         machine_text(),
-        f"fit time, median of {args.repeats} interleaved (threads={args.threads}), d = 4, float64; wall s; "
-        "ratio = RewardGP / peer",
+        f"fit time, median of {args.repeats} interleaved (threads={args.threads}), d = 4, float64: process CPU s "
+        "(wall s); ratio = RewardGP / peer in CPU time (wall ratio in brackets)",
     ]
-    lines.append(
-        f"{'n':>6} {'RewardGP s':>11} {'(cpu s)':>8} {'STGP same-kernel s':>19} {'ratio':>6} {'STGP default s':>15} "
-        f"{'ratio':>6}"
-    )
+    lines.append(f"{'n':>6} {'RewardGP':>17} {'STGP same-kernel':>17} {'ratio':>12} {'STGP default':>17} {'ratio':>12}")
     lines.append("-" * len(lines[-1]))
     print("\n".join(lines), flush=True)
     for n in args.sizes:
         x, y = data(n)
         repeats = args.repeats if n <= 100 else max(3, args.repeats // 2)
-        (ours, ours_cpu), (same, _), (default, _) = interleaved(
+        (ours, ours_cpu), (same, same_cpu), (default, default_cpu) = interleaved(
             [
                 lambda x=x, y=y, fit=fit: fit(x, y)
                 for fit in (fit_reward_gp, fit_botorch_same_kernel, fit_botorch_default)
             ],
             repeats=repeats,
         )
-        lines.append(
-            f"{n:>6} {ours:>11.4f} {ours_cpu:>8.4f} {same:>19.4f} {ours / same:>6.2f} {default:>15.4f} "
-            f"{ours / default:>6.2f}"
-        )
+        cells = [f"{c:.4f} ({w:.3f})" for c, w in ((ours_cpu, ours), (same_cpu, same), (default_cpu, default))]
+        ratios = [f"{ours_cpu / c:.2f} [{ours / w:.2f}]" for c, w in ((same_cpu, same), (default_cpu, default))]
+        lines.append(f"{n:>6} {cells[0]:>17} {cells[1]:>17} {ratios[0]:>12} {cells[2]:>17} {ratios[1]:>12}")
         print(lines[-1], flush=True)
     (Path(__file__).parent / "results" / "gp_fit.txt").write_text("\n".join(lines) + "\n")
 

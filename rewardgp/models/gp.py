@@ -304,9 +304,13 @@ class RewardGP(SingleTaskGP):
             if stationary:
                 warm.eval()
                 return warm
-        starts = [warm]
-        if fresh:
-            starts.append(self.new_like(outcomes, ratings))  # the factory's kernel, fresh
+        if not fresh:
+            try:
+                return warm.fit()
+            except Exception:  # a failed fit keeps the start
+                warm.eval()
+                return warm
+        starts = [warm, self.new_like(outcomes, ratings)]  # the fresh one: the factory's kernel
         candidates = []
         for model in starts:
             try:
