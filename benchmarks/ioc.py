@@ -11,7 +11,8 @@ Sections (``--section``; all by default):
 - ``plane``: 16 and 32 locally optimal examples (``--counts`` for others, ``--global`` adds
   globally optimal ones, ``--maxent`` the discretised MaxEnt baseline), linear and GP reward.
 - ``noise``: 16 locally optimal plane examples with Gaussian control noise (``--noise``, 0.05
-  by default) added, the learner's likelihood assuming that noise (``likelihood_noise``).
+  by default) added; the protocol's default likelihood (the GP's assumes that noise, the
+  linear reward's does not: ``IOCExperiment.likelihood_noise``).
 - ``arm``: 2 to 8 links, 16 locally optimal examples of 32 steps (``--arm-seeds`` seeds).
 - ``driving``: each style from 16 globally optimal examples (``--driving-seeds`` seeds, 16 test
   scenes); the learned driver's speed, lane changes and distances next to the true style's.
@@ -96,7 +97,7 @@ def ioc_row(section: str, cfg: IOCExperiment) -> dict:
         "case": case_of(section, cfg),
         "method": cfg.reward,
         **{k: s[k] for k in ("task", "optimal", "demos", "noise", "seed", "fit_seconds", "iterations", "converged")},
-        "likelihood_noise": cfg.likelihood_noise,
+        "likelihood_noise": s["likelihood_noise"],
         "links": cfg.links,
         "style": cfg.style,
         "loss_train": s["reward_loss_train"],
@@ -169,7 +170,7 @@ def plan(args: argparse.Namespace) -> list[tuple[str, dict[str, Any]]]:
         if "noise" in args.section:
             for noise in args.noise:
                 for reward in methods:
-                    fields = {"reward": reward, "demos": 16, "noise": noise, "likelihood_noise": noise}
+                    fields = {"reward": reward, "demos": 16, "noise": noise}
                     jobs.append(("noise", {**fields, "seed": seed}))
         if "arm" in args.section and i < args.arm_seeds:
             for links in LINKS:

@@ -78,7 +78,9 @@ class IOCExperiment:
         scale_prior_mean: The prior mean of the reward's scale (:class:`rewardgp.irl.ioc.Profile`);
             ``None``: the reward model's own (:attr:`rewardgp.irl.ioc.IOCReward.scale_prior_mean`).
         likelihood_noise: The control noise the likelihood assumes
-            (:func:`rewardgp.irl.ioc.noisy_laplace_log_likelihood`); 0: eq. 4, exact examples.
+            (:func:`rewardgp.irl.ioc.noisy_laplace_log_likelihood`); 0: eq. 4, exact examples;
+            ``None``: ``noise`` where the reward model uses the noise model by default (the GP;
+            :attr:`rewardgp.irl.ioc.IOCReward.noise_model_by_default`), 0 otherwise.
         max_iter: The fit's L-BFGS iterations.
         seed: Seeds the examples, the control noise, the reward model (inducing inputs) and the
             evaluation, each from its own stream (:mod:`rewardgp._seeds`): the test starts and the
@@ -101,7 +103,7 @@ class IOCExperiment:
     restarts: int | None = None
     num_inducing: int = 64
     scale_prior_mean: float | None = None
-    likelihood_noise: float = 0.0
+    likelihood_noise: float | None = None
     max_iter: int = 500
     seed: int = 0
     threads: int = 1
@@ -119,7 +121,7 @@ class IOCExperiment:
             raise ValueError(f"demos and test_starts must be >= 1; got {self.demos} and {self.test_starts}")
         if self.noise < 0:
             raise ValueError(f"noise must be >= 0; got {self.noise}")
-        if not self.likelihood_noise >= 0:
+        if self.likelihood_noise is not None and not self.likelihood_noise >= 0:
             raise ValueError(f"likelihood_noise must be >= 0; got {self.likelihood_noise}")
         if self.scale_prior_mean is not None and not self.scale_prior_mean > 0:
             raise ValueError(f"scale_prior_mean must be positive or None; got {self.scale_prior_mean}")
@@ -185,6 +187,10 @@ def run_protocol(cfg: IOCExperiment, *, logger: RunLogger | None = None) -> IOCR
     demos = Trajectories(clean.starts, controls)
     model = make_reward(cfg, task, demos, ioc_model_stream(cfg.seed))
 
+    likelihood_noise = cfg.likelihood_noise
+    if likelihood_noise is None:
+        likelihood_noise = cfg.noise if model.noise_model_by_default else 0.0
+
     def log_objective(evaluation: int, value: float) -> None:
         if logger is not None:
             logger.scalars({"fit/objective_per_evaluation": value}, evaluation)
@@ -194,7 +200,7 @@ def run_protocol(cfg: IOCExperiment, *, logger: RunLogger | None = None) -> IOCR
         model,
         demos,
         scale_prior_mean=cfg.scale_prior_mean,
-        noise=cfg.likelihood_noise,
+        noise=likelihood_noise,
         max_iter=cfg.max_iter,
         progress=cfg.progress,
         callback=log_objective,
@@ -217,6 +223,7 @@ def run_protocol(cfg: IOCExperiment, *, logger: RunLogger | None = None) -> IOCR
         "demos": cfg.demos,
         "optimal": cfg.optimal,
         "noise": cfg.noise,
+        "likelihood_noise": likelihood_noise,
         "seed": cfg.seed,
         "reward_loss_train": train.loss,
         "reward_loss_test": test.loss,

@@ -46,6 +46,9 @@ class IOCReward(ABC):
     #: ``s*`` stops at ``n s_0 / 2`` where the reward can make every gradient vanish: ``s_0`` then
     #: sets how much gradient the fit trades for curvature (README, "Continuous inverse optimal control").
     scale_prior_mean: float = 10.0
+    #: Whether a protocol that knows its examples' control noise should assume it in the likelihood
+    #: by default (:func:`~rewardgp.irl.ioc.noisy_laplace_log_likelihood`; where it helped, README).
+    noise_model_by_default: bool = True
 
     def __init__(
         self, control_features: Callable[[Tensor], Tensor], *, control_dim: int, dtype: torch.dtype = torch.float64
@@ -139,6 +142,7 @@ class LinearReward(IOCReward):
     """
 
     scale_prior_mean = 1000.0
+    noise_model_by_default = False
 
     def __init__(
         self,
