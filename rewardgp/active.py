@@ -721,7 +721,13 @@ class ActiveRewardLearner:
                     self.acquisition.update(self.model)
                 continue
             selection = select_query(
-                self.model, self.library, acquisition, threshold=cfg.threshold, candidates=candidates, top_k=cfg.top_k
+                self.model,
+                self.library,
+                acquisition,
+                threshold=cfg.threshold,
+                candidates=candidates,
+                top_k=cfg.top_k,
+                scale=self.scale,
             )
             if selection.nominee is None:
                 reason = selection.reason
@@ -746,7 +752,13 @@ class ActiveRewardLearner:
         reasons = []
         if cfg.feedback == "mixed":
             selection = select_query(
-                model, library, acquisition, threshold=cfg.threshold, candidates=candidates, top_k=cfg.top_k
+                model,
+                library,
+                acquisition,
+                threshold=cfg.threshold,
+                candidates=candidates,
+                top_k=cfg.top_k,
+                scale=self.scale,
             )
             rating = selection.nominee
             reasons.append(selection.reason)

@@ -157,3 +157,19 @@ def test_bad_feedback_settings_are_refused_before_anything_runs():
         )
     with pytest.raises(ValueError, match="acquisition=epd"):
         ActiveRewardLearner(task, ScaledRater(task), ActiveConfig(acquisition="epd"))
+
+
+def test_a_checkpoint_written_before_feedback_kinds_resumes_as_gaussian_ratings_only():
+    task = ToyTask()
+    learner, _, _ = _run(NoisyRater(task), 1)
+    state = learner.state_dict()
+    for key in ("feedback", "likelihood", "rating_cost", "comparison_cost"):
+        del state["config"][key]
+    for key in ("comparisons", "question_kinds", "likelihood"):
+        del state[key]
+    again = ActiveRewardLearner(task, NoisyRater(task), ActiveConfig(**SMALL), seed=2)
+    again.load_state_dict(state)
+    assert again.ratings == learner.ratings and again.question_kinds == ["rating"] * len(learner.ratings)
+    mixed = ActiveRewardLearner(task, ComparingRater(task), ActiveConfig(**SMALL, feedback="mixed"), seed=2)
+    with pytest.raises(ValueError, match="written before feedback kinds"):
+        mixed.load_state_dict(state)

@@ -17,6 +17,7 @@ from torch import Tensor
 
 from rewardgp.acquisition.functions import evaluate_on
 from rewardgp.acquisition.library import OutcomeLibrary
+from rewardgp.acquisition.pairs import bounded_rating_information
 
 
 class RatingModel(Protocol):
@@ -47,6 +48,8 @@ class Nominee:
         acquisition_value: ``u(o+)``.
         std: The posterior standard deviation of the latent reward there (rating units).
         noise_std: The model's rater noise ``sigma_n`` (rating units).
+        scale_ratio: On a bounded scale, the ``sigma/sigma_n`` of a raw rating as informative as
+            this one (:func:`select_query`'s ``scale``), else ``None``.
     """
 
     index: int
@@ -56,11 +59,13 @@ class Nominee:
     acquisition_value: float
     std: float
     noise_std: float
+    scale_ratio: float | None = None
 
     @property
     def ratio(self) -> float:
-        """``sigma(o+) / sigma_n``, the quantity compared with lambda."""
-        return self.std / self.noise_std
+        """``sigma(o+) / sigma_n``, the quantity compared with lambda (on a bounded scale, its
+        information-equivalent :attr:`scale_ratio`)."""
+        return self.std / self.noise_std if self.scale_ratio is None else self.scale_ratio
 
 
 @dataclass(frozen=True)
@@ -88,6 +93,7 @@ def select_query(
     threshold: float,
     candidates: Tensor | None = None,
     top_k: int = 1,
+    scale: tuple[float, float, float | None] | None = None,
 ) -> Selection:
     """Nominate ``o+`` by the acquisition function and apply the lambda rule.
 
@@ -104,6 +110,13 @@ def select_query(
         candidates: Library indices (long) or an ``N`` boolean mask of the outcomes to
             choose among; all by default.
         top_k: How many of the best candidates the lambda test may look at.
+        scale: ``(low, high, step)`` of a bounded rating scale, or ``None``. On a scale a rating
+            says less where the reward is likely beyond an end (a clipped 0 only says "at most
+            0"); the lambda test then compares with lambda the ``sigma/sigma_n`` of the raw rating
+            that carries as much information, ``sqrt(exp(2 I) - 1)`` with ``I`` the bounded
+            rating's mutual information with f
+            (:func:`~rewardgp.acquisition.pairs.bounded_rating_information`). Off the scale's
+            ends this is ``sigma/sigma_n``; for a reward surely below it, about 0.
     """
     if threshold < 0:
         raise ValueError(f"threshold must be >= 0; got {threshold}")
@@ -115,11 +128,15 @@ def select_query(
     values = evaluate_on(acquisition, library.outcomes[index])
     order = torch.argsort(values, descending=True, stable=True)[:top_k]
     ranked = index[order]
-    _, std = model.predict(library.outcomes[ranked])
+    mean, std = model.predict(library.outcomes[ranked])
     noise = float(model.noise_std)
     rated = library.rated[ranked]
+    ratios = std / noise
+    if scale is not None:
+        info = bounded_rating_information(mean, std**2, noise_std=noise, low=scale[0], high=scale[1], step=scale[2])
+        ratios = torch.expm1(2 * info).clamp_min(0.0).sqrt()
     for j in range(ranked.numel()):
-        if bool(rated[j]) or float(std[j]) / noise <= threshold:
+        if bool(rated[j]) or float(ratios[j]) <= threshold:
             continue
         i = int(ranked[j])
         nominee = Nominee(
@@ -130,6 +147,7 @@ def select_query(
             acquisition_value=float(values[order[j]]),
             std=float(std[j]),
             noise_std=noise,
+            scale_ratio=None if scale is None else float(ratios[j]),
         )
         return Selection(nominee=nominee, argmax=int(ranked[0]), reason="query")
     # The reason speaks of o+ itself, the argmax.

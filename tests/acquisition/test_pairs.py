@@ -149,3 +149,23 @@ def test_select_pair_skips_pairs_asked_before():
     assert alone.nominee is None and alone.reason == "no candidates"
     with pytest.raises(ValueError, match="threshold must be >= 0"):
         select_pair(model, library, pool, noise_std=1.0, threshold=-1.0)
+
+
+def test_on_a_bounded_scale_the_lambda_rule_weighs_what_a_rating_would_say():
+    """select_query's lambda test on a scale: the sigma/sigma_n of an equally informative raw
+    rating. On a scale too wide to clip it is sigma/sigma_n; for rewards surely below the
+    scale's bottom a rating ("at most low") says nothing, and nobody is asked."""
+    from botorch.acquisition import UpperConfidenceBound
+
+    from rewardgp.acquisition import select_query
+
+    model, library = _model_and_library()
+    acquisition = UpperConfidenceBound(model, beta=2.0)
+    plain = select_query(model, library, acquisition, threshold=0.5)
+    wide = select_query(model, library, acquisition, threshold=0.5, scale=(-1e3, 1e3, 1e-3))
+    assert wide.nominee.index == plain.nominee.index
+    assert wide.nominee.ratio == pytest.approx(plain.nominee.std / plain.nominee.noise_std, rel=1e-3)
+    mean, std = model.predict(library.outcomes)
+    above = float((mean + 12 * std).max())
+    below = select_query(model, library, acquisition, threshold=0.5, scale=(above, above + 10.0, None))
+    assert below.nominee is None and below.reason == "certain"
