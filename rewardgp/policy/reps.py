@@ -247,23 +247,22 @@ class _StandardDual:
         else:
             # The normal equations with a tiny ridge: duplicated features stay solvable (on any device).
             weighted = free if q is None else free * (n * q).unsqueeze(-1)
-            ridge = 1e-8 * n * torch.eye(k, dtype=r.dtype, device=r.device)
-            alpha = torch.linalg.solve(torch.addmm(ridge, weighted.mT, free), (r @ weighted).mT).mT
+            gram = weighted.mT @ free
+            gram.diagonal().add_(1e-8 * n)
+            alpha = torch.linalg.solve(gram, (r @ weighted).mT).mT
             residual = torch.addmm(r, alpha, free.mT, alpha=-1)
+        # The residuals' q-mean is zero (rewards and features are centred by it).
+        square = residual * residual
         if q is None:
-            variance = residual.var(-1, correction=0, keepdim=True)
+            variance, third = square.mean(-1, keepdim=True), (square * residual).mean(-1, keepdim=True)
         else:
-            variance = (q * (residual - residual @ q.unsqueeze(-1)) ** 2).sum(-1, keepdim=True)
+            variance, third = square @ q.unsqueeze(-1), (square * residual) @ q.unsqueeze(-1)
         # KL(beta = 1/eta) ~ k2 beta^2 / 2 + k3 beta^3 / 3 (cumulants of A under q): one Newton
-        # step for the cubic from the quadratic's root, kept within a factor 2 of it.
-        beta = (2 * self.epsilon / variance.clamp_min(1e-12)).sqrt()
-        if self.log_q is None:
-            third = (residual - residual.mean(-1, keepdim=True)).pow(3).mean(-1, keepdim=True)
-        else:
-            third = (q * (residual - residual @ q.unsqueeze(-1)) ** 3).sum(-1, keepdim=True)
-        correction = third * beta / (3 * (variance + third * beta).clamp_min(1e-12))
-        beta = beta * (1 - correction).clamp(0.5, 2.0)
-        y = -torch.log(beta.clamp(max=1e3))
+        # step for the cubic from the quadratic's root eta0, kept within a factor 2 of it.
+        eta = (variance * (0.5 / self.epsilon)).sqrt().clamp_min(1e-3)
+        skew = third / eta  # k3 beta
+        factor = (1 - skew / (3 * (variance + skew).clamp_min(1e-12))).clamp(0.5, 2.0)
+        y = torch.log(eta / factor)
         return y if alpha is None else torch.cat([y, alpha], -1)
 
     def eta(self, x: Tensor) -> Tensor:
@@ -295,20 +294,38 @@ class _StandardDual:
 
 def _solve(
     rewards: Tensor, features: Tensor, log_q: Tensor | None, epsilon: float
-) -> tuple[_StandardDual, Tensor, OptimizeResult]:
-    """Solve the independent duals of a ``b x n`` batch by Newton: the problem, ``x`` and the result."""
+) -> tuple[_StandardDual, Tensor, Tensor, Tensor, Tensor, OptimizeResult]:
+    """Solve the independent duals of a ``b x n`` batch by Newton.
+
+    Returns:
+        The problem, ``x`` (``b x (1 + k)``), ``log p`` and ``p`` (``b x n``), ``KL(p || q)``
+        (``b``) and the optimiser's result.
+    """
     with torch.no_grad():
         problem = _StandardDual(rewards.detach(), features, log_q, epsilon)
         tolerance = max(_TOLERANCE, 100 * torch.finfo(rewards.dtype).eps)
-        result = newton(
-            problem.derivatives,
-            problem.start(),
-            tolerance_grad=tolerance,
-            max_step=_MAX_STEP,
-            regularisation=_REGULARISATION,
-            final_step=True,
-        )
-    return problem, result.params["x"], result
+        x = problem.start()
+        for _ in range(3):
+            result = newton(
+                problem.derivatives,
+                x,
+                tolerance_grad=tolerance,
+                max_step=_MAX_STEP,
+                regularisation=_REGULARISATION,
+                final_step=True,
+            )
+            x = result.params["x"]
+            log_p = problem.log_weights(x)
+            p = torch.exp(log_p)
+            log_ratio = log_p + math.log(log_p.shape[-1]) if log_q is None else log_p - log_q
+            kl = (p * log_ratio).sum(-1)
+            # In log eta the gradient is eta (eps - KL): a small eta can hide a KL above the
+            # bound. Where it does, go on with a tolerance that bounds eps - KL itself.
+            over = kl > epsilon + tolerance
+            if not bool(over.any()):
+                break
+            tolerance = tolerance * float(problem.eta(x)[over].min().clamp_max(1.0))
+    return problem, x, log_p, p, kl, result
 
 
 def reps_weights(
@@ -336,11 +353,8 @@ def reps_weights(
     """
     rewards = as_tensor("rewards", rewards, ndim=1)
     rewards, features, log_q = _check_batch(rewards, features, epsilon, log_importance)
-    problem, x, result = _solve(rewards.unsqueeze(0), features, log_q, epsilon)
+    problem, x, _, p, kl, result = _solve(rewards.unsqueeze(0), features, log_q, epsilon)
     with torch.no_grad():
-        log_p = problem.log_weights(x)[0]
-        p = torch.exp(log_p)
-        kl = float(p @ (log_p + math.log(len(p)) if log_q is None else log_p - log_q))
         eta = problem.eta(x)
         alpha = problem.alpha(x, 0)
     dual_result = OptimizeResult(
@@ -352,7 +366,9 @@ def reps_weights(
         reason=result.reason,
         values=result.values,
     )
-    return REPSWeights(weights=p, eta=float(eta[0] * problem.scale[0, 0]), alpha=alpha, kl=kl, dual=dual_result)
+    return REPSWeights(
+        weights=p[0], eta=float(eta[0] * problem.scale[0, 0]), alpha=alpha, kl=float(kl[0]), dual=dual_result
+    )
 
 
 def reps_weights_batch(
@@ -375,9 +391,7 @@ def reps_weights_batch(
     """
     rewards = as_tensor("rewards", rewards, ndim=2)
     rewards, features, log_q = _check_batch(rewards, features, epsilon, log_importance)
-    problem, x, _ = _solve(rewards, features, log_q, epsilon)
-    with torch.no_grad():
-        return torch.exp(problem.log_weights(x))
+    return _solve(rewards, features, log_q, epsilon)[3]
 
 
 class EpisodicREPS:
