@@ -118,7 +118,8 @@ def test_hyperparameter_recovery(seed):
     g = torch.Generator().manual_seed(seed)
     n, lengthscale, signal, noise = 200, 0.15, 2.0, 0.3
     x = torch.rand(n, 2, generator=g, dtype=D64)
-    K = plain_se(x, x, signal**2, lengthscale) + 1e-9 * torch.eye(n, dtype=D64)
+    # The sample's covariance, vectorised (plain_se's loops took most of this test's time at n = 200).
+    K = signal**2 * torch.exp(-(torch.cdist(x, x) ** 2) / (2 * lengthscale**2)) + 1e-9 * torch.eye(n, dtype=D64)
     f = torch.linalg.cholesky(K) @ torch.randn(n, generator=g, dtype=D64)
     y = f + noise * torch.randn(n, generator=g, dtype=D64)
     fitted = RewardGP(x, y).fit().hyperparameters()
