@@ -66,8 +66,8 @@ def state_visitation_finite(
             :class:`FiniteSoftSolution` of this horizon they come from. Given the solution, each
             step's probabilities are exponentiated from its log-policy as the pass reaches them, so
             the ``T x S x A`` array of probabilities is never built (and never checked: the solver
-            normalised it); gradients then flow to the solution's log-policy. At 4,096 states a
-            soft value iteration plus visitation pass takes 14 ms this way, 21 ms passing ``.policy``.
+            normalised it); gradients then flow to the solution's log-policy. It is the faster way
+            (``benchmarks/irl_speed.py``, "via pi"; the README's IRL speed section).
         horizon: ``T``.
         initial: ``... x S`` start weights; the MDP's initial distribution by default.
 
