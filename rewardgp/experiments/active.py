@@ -73,7 +73,8 @@ class ActiveExperiment(ActiveConfig):
         rater: ``expert`` (the programmed noisy expert), ``web`` (you, in a browser),
             ``terminal`` (you, at the terminal), or the import path of your own (called with
             ``task, **rater_options``).
-        rater_options: Keyword arguments of your own rater.
+        rater_options: Keyword arguments of your own rater; for the programmed expert, ``tie_band``
+            (the "about equal" band of its comparisons, in scale units).
         rater_noise: The expert's noise (``None``: 7.5 % of the initial policy's reward spread).
         rater_scale: ``[low, high]``: ratings on this scale (a person: 0..10 by default).
         rater_rounding: Whole marks only (needs ``rater_scale`` for the expert).

@@ -64,16 +64,27 @@ def make_task(config: ActiveExperiment) -> EpisodicTask:
     return entry(**config.task_options)
 
 
+#: The programmed expert's ``rater_options`` (its noise, scale and rounding have keys of their own):
+#: ``tie_band``, the "about equal" band of its comparisons in scale units (``++rater_options.tie_band=0.5``).
+EXPERT_OPTIONS = ("tie_band",)
+
+
 @RATERS.register("expert", help="the programmed noisy expert (rewardgp.raters.expert)")
 def _expert(config: ActiveExperiment, task: EpisodicTask) -> Any:
     from rewardgp.raters.expert import ProgrammedExpert
 
+    unknown = sorted(set(config.rater_options) - set(EXPERT_OPTIONS))
+    if unknown:
+        raise ValueError(
+            f"rater_options {unknown} are not options of the programmed expert; it takes {list(EXPERT_OPTIONS)}"
+        )
     return ProgrammedExpert(
         task,
         noise_std=config.rater_noise,
         scale=None if config.rater_scale is None else (float(config.rater_scale[0]), float(config.rater_scale[1])),
         rounding=config.rater_rounding,
         generator=rater_stream(config.seed),
+        **config.rater_options,
     )
 
 
