@@ -185,8 +185,8 @@ def plan(args: argparse.Namespace) -> list[tuple[str, dict[str, Any]]]:
 
 
 def run_jobs(jobs: list[tuple[str, dict[str, Any]]], rows: list[dict]) -> None:
-    done = {r["key"] for r in rows}
     for section, fields in jobs:
+        done = {r["key"] for r in load()}  # another process may have run it meanwhile
         if section == "maxent":
             key = f"plane/{fields['optimal']} d{fields['demos']}/maxent/s{fields['seed']}"
             if key not in done:
