@@ -26,7 +26,8 @@ from rewardgp.optim import OptimizeResult, newton
 from rewardgp.policy.gaussian import LinearGaussianPolicy
 
 # Newton stops at a gradient of 1e-6 and takes one more, unevaluated, step: over 360 problems
-# (benchmarks/reps_speed.py's and random ones, epsilon 0.1-1) the gradient there was at most 3.3e-12.
+# (random rewards and features, 30-100 samples, 0-4 context dimensions, epsilon 0.1-1, and
+# benchmarks/reps_speed.py's) the gradient after it was at most 3.3e-12 (1e-9 before, evaluated).
 _TOLERANCE = 1e-6
 _REGULARISATION = 0.3  # of the Newton step; fewest iterations over a grid of problems and epsilons
 _MAX_STEP = 50.0  # of a Newton step in log eta or in a standardised alpha (a vanishing curvature)
@@ -41,7 +42,8 @@ class REPSWeights:
         eta: The temperature (in the units of the rewards given).
         alpha: ``k`` value-function weights, V(s) = alpha^T phi(s) (reward units).
         kl: ``KL(p || q)`` between the new and the old sample distributions.
-        dual: The optimiser's result on the standardised problem.
+        dual: The optimiser's result on the standardised problem (``eta``, and ``alpha``
+            on the standardised non-constant features).
     """
 
     weights: Tensor
