@@ -8,8 +8,10 @@ proposes them and learns from what comes back:
 2. :meth:`AskTellSession.tell` takes their outcome features (and, optionally, a recording of
    each rollout: a GIF or a video file, and joint trajectories).
 3. The questions for the person come out (:meth:`AskTellSession.questions`) and their
-   answers go in (:meth:`AskTellSession.answer`, :meth:`AskTellSession.skip`), one question
-   at a time as the lambda rule decides; or a rater answers them all
+   answers go in, one question at a time as the lambda rule decides: a rating of one rollout
+   (:meth:`AskTellSession.answer`) or, with ``loop.feedback`` ``comparisons`` or ``mixed``,
+   which of two rollouts is better (:meth:`AskTellSession.answer_comparison`), or a skip
+   (:meth:`AskTellSession.skip`); or a rater answers them all
    (:meth:`AskTellSession.answer_with`: a programmed rater, the terminal, or the web page of
    :meth:`AskTellSession.web_rater`, which shows the recording the robot sent).
 4. When the rule asks no more, the REPS update happens by itself and the next batch can be asked.
@@ -68,7 +70,7 @@ from rewardgp.active import ActiveConfig, ActiveRewardLearner, IterationStats
 from rewardgp.experiments.rundir import SETTINGS, RunDirectory, RunDirectoryError, check_binding, read_binding
 from rewardgp.logging import atomic_save, load_checkpoint
 from rewardgp.policy import LinearGaussianPolicy
-from rewardgp.raters.feedback import Query
+from rewardgp.raters.feedback import ABOUT_EQUAL, COMPARISON_ANSWERS, FIRST_BETTER, SECOND_BETTER, Query
 from rewardgp.raters.store import QueryClosedError, RatingStore, StoreMismatchError
 from rewardgp.tasks.base import EpisodicTask, Rollouts
 
@@ -360,6 +362,36 @@ class _Unanswered:
     def rate(self, rollouts: Rollouts) -> Tensor:
         raise _Waiting
 
+    def compare(self, first: Rollouts, second: Rollouts) -> Tensor:
+        raise _Waiting
+
+
+#: A comparison's answer by word (:meth:`AskTellSession.answer_comparison`, the protocol's
+#: ``choice``): the first rollout (shown left) better, the second (right) better, or about equal.
+CHOICES: dict[str, float] = {
+    "first": FIRST_BETTER,
+    "left": FIRST_BETTER,
+    "second": SECOND_BETTER,
+    "right": SECOND_BETTER,
+    "equal": ABOUT_EQUAL,
+}
+
+
+def comparison_choice(choice: Any) -> float:
+    """A comparison's answer code (1, -1, 0) from a word of :data:`CHOICES` or the code itself.
+
+    Raises:
+        ValueError: Anything else, naming what was given (``nan``: use ``skip``).
+    """
+    if isinstance(choice, str) and choice.lower() in CHOICES:
+        return CHOICES[choice.lower()]
+    if isinstance(choice, int | float) and not isinstance(choice, bool) and choice in COMPARISON_ANSWERS:
+        return float(choice)
+    raise ValueError(
+        f"a comparison's answer must be one of {', '.join(map(repr, CHOICES))} or the code 1 (first better), "
+        f"-1 (second better), 0 (about equal); got {choice!r} (skip(query_id) skips a question)"
+    )
+
 
 # ---------------------------------------------------------------------- what comes out
 def _rows(t: Tensor) -> list[list[float]]:
@@ -399,13 +431,22 @@ class Batch:
 class OpenQuestion:
     """A question the loop waits on, with what a person needs to answer it.
 
+    A rating question asks how good one rollout is (:meth:`AskTellSession.answer`); a
+    comparison question (``query.second_rollout_id`` set, :attr:`question` ``"comparison"``)
+    asks which of two is better (:meth:`AskTellSession.answer_comparison`), the first shown
+    left and the second right. The ``second_*`` fields describe a comparison's second rollout
+    and are ``None`` on a rating question.
+
     Attributes:
-        query: The store's question (``query_id`` is what :meth:`AskTellSession.answer` names;
-            ``expected`` and ``at_most`` filled in).
-        outcome: The rollout's ``d`` outcome features, as told.
+        query: The store's question (``query_id`` is what an answer names; ``expected`` and
+            ``at_most`` filled in).
+        outcome: The (first) rollout's ``d`` outcome features, as told.
         outcome_names: Their ``d`` names.
-        recording: The copy of the rollout's recording in the session directory, or ``None``.
+        recording: The copy of the (first) rollout's recording in the session directory, or ``None``.
         media_type: The recording's media type (``image/gif``, ``video/mp4``, ...), or ``None``.
+        second_outcome: A comparison's second rollout's ``d`` outcome features.
+        second_recording: The copy of its recording, or ``None``.
+        second_media_type: Its recording's media type, or ``None``.
     """
 
     query: Query
@@ -413,18 +454,36 @@ class OpenQuestion:
     outcome_names: tuple[str, ...]
     recording: Path | None = None
     media_type: str | None = None
+    second_outcome: tuple[float, ...] | None = None
+    second_recording: Path | None = None
+    second_media_type: str | None = None
+
+    @property
+    def is_comparison(self) -> bool:
+        """Whether it asks to compare two rollouts rather than rate one."""
+        return self.query.is_comparison
+
+    @property
+    def question(self) -> str:
+        """``"rating"`` (of one rollout) or ``"comparison"`` (of two)."""
+        return "comparison" if self.is_comparison else "rating"
 
     def to_json(self) -> dict[str, Any]:
-        """Plain JSON: the question's fields, the outcome and the recording's path."""
+        """Plain JSON: ``question`` (``"rating"`` or ``"comparison"``), the store's question's
+        fields, the outcomes and the recordings' paths (the ``second_*`` keys ``null`` on a rating)."""
         query = asdict(self.query)
         for key in ("acquisition_value", "ratio", "asked"):
             query[key] = None if math.isnan(query[key]) else query[key]
         return {
+            "question": self.question,
             **query,
             "outcome": list(self.outcome),
             "outcome_names": list(self.outcome_names),
             "recording": None if self.recording is None else str(self.recording),
             "media_type": self.media_type,
+            "second_outcome": None if self.second_outcome is None else list(self.second_outcome),
+            "second_recording": None if self.second_recording is None else str(self.second_recording),
+            "second_media_type": self.second_media_type,
         }
 
 
@@ -467,9 +526,10 @@ class Status:
         iterations: Policy updates planned.
         batch: The batch asked and not yet learned from (phases ``tell`` and ``answer``), or ``None``.
         questions: The open questions (phase ``answer``).
-        queries: Questions asked so far (skipped ones included).
-        ratings: Answers given so far (skipped ones not).
+        queries: Questions asked so far, ratings and comparisons (skipped ones included).
+        ratings: Ratings given so far (skipped ones not).
         last_update: What the last policy update did, or ``None`` before the first.
+        comparisons: Comparisons answered so far (skipped ones not).
     """
 
     phase: str
@@ -480,6 +540,7 @@ class Status:
     queries: int
     ratings: int
     last_update: dict[str, Any] | None
+    comparisons: int = 0
 
     def to_json(self) -> dict[str, Any]:
         """Plain JSON."""
@@ -491,6 +552,7 @@ class Status:
             "questions": [q.to_json() for q in self.questions],
             "queries": self.queries,
             "ratings": self.ratings,
+            "comparisons": self.comparisons,
             "last_update": self.last_update,
         }
 
@@ -850,27 +912,39 @@ class AskTellSession:
     def questions(self) -> tuple[OpenQuestion, ...]:
         """The questions the loop waits on now (empty unless the phase is ``"answer"``).
 
-        Usually one; the first iteration's ``initial_ratings`` come together, and in mode
-        ``all`` every rollout of the iteration. They may be answered in any order; once all
-        are, the loop goes on and the next one (or the update) follows.
+        Usually one; the first iteration's initial questions come together (``initial_ratings``
+        ratings, or with ``feedback=comparisons`` the initial pairs), and in mode ``all`` every
+        rollout of the iteration. They may be answered in any order; once all are, the loop
+        goes on and the next one (or the update) follows. With ``loop.feedback`` ``comparisons``
+        or ``mixed`` a question may compare two rollouts (:attr:`OpenQuestion.question`).
         """
         expected, at_most = self.store.expected_queries()
         out = []
         for q in self.store.queries(status="open"):
-            known = self.store.rendering(q.rollout_id)
+            first = self._rollout(q.rollout_id)
+            second = (None, None, None) if q.second_rollout_id is None else self._rollout(q.second_rollout_id)
             out.append(
                 OpenQuestion(
                     query=replace(q, expected=expected, at_most=at_most),
-                    outcome=tuple(self.store.outcomes([q.rollout_id])[0].tolist()),
+                    outcome=first[0],
                     outcome_names=self.task.outcome_names,
-                    recording=None if known is None else known[0],
-                    media_type=None if known is None else known[1],
+                    recording=first[1],
+                    media_type=first[2],
+                    second_outcome=second[0],
+                    second_recording=second[1],
+                    second_media_type=second[2],
                 )
             )
         return tuple(out)
 
+    def _rollout(self, rollout_id: int) -> tuple[tuple[float, ...], Path | None, str | None]:
+        """A told rollout's outcome features, recording and the recording's media type."""
+        known = self.store.rendering(rollout_id)
+        outcome = tuple(self.store.outcomes([rollout_id])[0].tolist())
+        return outcome, None if known is None else known[0], None if known is None else known[1]
+
     def answer(self, query_id: int, value: float, *, rater: str = "client") -> Progress:
-        """Commit the answer to an open question; once the loop's open questions are all answered, it goes on.
+        """Commit the rating of an open rating question; once the loop's open questions are all answered, it goes on.
 
         Args:
             query_id: The question (:attr:`OpenQuestion.query`'s ``query_id``).
@@ -882,17 +956,39 @@ class AskTellSession:
 
         Raises:
             QueryClosedError: The question is not open (unknown, answered or skipped before).
-            ValueError: ``value`` is not a finite number or lies off the scale; nothing changed.
+            ValueError: ``value`` is not a finite number or lies off the scale, or the question
+                compares two rollouts (:meth:`answer_comparison` answers it); nothing changed.
         """
         if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
             raise ValueError(f"a rating must be a finite number; got {value!r} (skip(query_id) skips a question)")
-        return self._commit(query_id, float(value), rater)
+        return self._commit(query_id, float(value), rater, comparison=False)
+
+    def answer_comparison(self, query_id: int, choice: str | float, *, rater: str = "client") -> Progress:
+        """Commit the answer to an open comparison question: which of its two rollouts is better.
+
+        Args:
+            query_id: The question (:attr:`OpenQuestion.query`'s ``query_id``).
+            choice: ``"first"`` or ``"left"`` (the first rollout, shown left, is better),
+                ``"second"`` or ``"right"``, ``"equal"`` (about equal): :data:`CHOICES`; or the
+                answer's code, 1, -1 or 0 (:data:`~rewardgp.raters.feedback.FIRST_BETTER`, ...).
+            rater: Who answered, recorded with the answer.
+
+        Returns:
+            The questions the loop waits on now, or the update that followed the last answer.
+
+        Raises:
+            QueryClosedError: The question is not open (unknown, answered or skipped before).
+            ValueError: ``choice`` is none of those, or the question asks to rate one rollout
+                (:meth:`answer` answers it); nothing changed.
+        """
+        return self._commit(query_id, comparison_choice(choice), rater, comparison=True)
 
     def skip(self, query_id: int, *, rater: str = "client") -> Progress:
-        """Skip an open question (the rollout is not asked about again); see :meth:`answer`."""
-        return self._commit(query_id, math.nan, rater)
+        """Skip an open question, a rating or a comparison (it is not asked again); see :meth:`answer`."""
+        return self._commit(query_id, math.nan, rater, comparison=None)
 
-    def _commit(self, query_id: int, value: float, rater: str) -> Progress:
+    def _commit(self, query_id: int, value: float, rater: str, *, comparison: bool | None) -> Progress:
+        """Commit an answer to an open question of the kind ``comparison`` says (``None``: either, a skip)."""
         if isinstance(query_id, bool) or not isinstance(query_id, int):
             raise ValueError(f"query_id must be an integer; got {query_id!r}")
         if not isinstance(rater, str) or not rater:
@@ -901,7 +997,23 @@ class AskTellSession:
             raise QueryClosedError(
                 f"question {query_id} is not open: no question is (the session waits to {self.phase})"
             )
-        self.store.answer(query_id, value, rater=rater)
+        query = self.store.query(query_id)
+        is_comparison = query is not None and query.is_comparison
+        if query is not None and query.status == "open" and comparison is not None and comparison != is_comparison:
+            if is_comparison:
+                raise ValueError(
+                    f"question {query_id} compares rollouts {query.rollout_id} and {query.second_rollout_id}: "
+                    "answer it with answer_comparison(query_id, 'first' | 'second' | 'equal') (the protocol's "
+                    "'choice'); nothing changed"
+                )
+            raise ValueError(
+                f"question {query_id} asks to rate rollout {query.rollout_id}, not to compare two: answer it with "
+                "answer(query_id, value) (the protocol's 'value'); nothing changed"
+            )
+        if is_comparison:
+            self.store.answer_comparison(query_id, value, rater=rater)
+        else:  # unknown or closed questions are refused by the store, naming why
+            self.store.answer(query_id, value, rater=rater)
         if self.store.queries(status="open"):
             return Progress(questions=self.questions(), update=None, phase="answer")
         return self._advance()
@@ -931,7 +1043,8 @@ class AskTellSession:
     def web_rater(self, **options: Any) -> WebRater:
         """A web rater for this session's questions, for :meth:`answer_with`: the page shows each
         rollout's recording (the GIF the robot told; "no recording" for a rollout without one),
-        its outcome features by name and the session's scale (0 .. 10 without one). The page
+        its outcome features by name and the session's scale (0 .. 10 without one); a
+        comparison shows its two rollouts' recordings side by side, the first on the left. The page
         shows GIFs only: a video recording is kept and handed out by :meth:`questions`, but
         the page, which serves every recording as a GIF, cannot play it.
 
@@ -971,6 +1084,7 @@ class AskTellSession:
             queries=self.store.num_queries,
             ratings=len(ratings),
             last_update=copy.deepcopy(history[-1]) if history else None,
+            comparisons=sum(not c.skipped for c in self.store.comparisons()),
         )
 
 
@@ -1009,15 +1123,20 @@ def _questions(session: AskTellSession, request: dict[str, Any]) -> dict[str, An
 
 
 def _answer(session: AskTellSession, request: dict[str, Any]) -> dict[str, Any]:
-    _request_keys("answer", request, ("query_id",), ("value", "skip", "rater"))
+    _request_keys("answer", request, ("query_id",), ("value", "choice", "skip", "rater"))
     skip = request.get("skip", False)
     if not isinstance(skip, bool):
         raise ValueError(f"answer: skip must be true or false; got {skip!r}")
-    if skip == ("value" in request):
-        raise ValueError("answer: give either a value or skip: true")
+    if skip + ("value" in request) + ("choice" in request) != 1:
+        raise ValueError(
+            "answer: give either a value (a rating), a choice (a comparison: 'first', 'second' or 'equal') "
+            "or skip: true"
+        )
     rater = request.get("rater", "client")
     if skip:
         return session.skip(request["query_id"], rater=rater).to_json()
+    if "choice" in request:
+        return session.answer_comparison(request["query_id"], request["choice"], rater=rater).to_json()
     return session.answer(request["query_id"], request["value"], rater=rater).to_json()
 
 
@@ -1034,7 +1153,8 @@ def _web(session: AskTellSession, request: dict[str, Any]) -> dict[str, Any]:
 #: The protocol's commands: ``request (a JSON object) -> reply (a JSON object)`` on an open session.
 #: ``status`` -> :class:`Status`; ``ask`` ``{n?, contexts?}`` -> :class:`Batch`; ``tell``
 #: ``{batch_id, outcomes, recordings?, paths?}`` -> :class:`Progress`; ``questions`` ->
-#: ``{phase, questions}``; ``answer`` ``{query_id, value | skip: true, rater?}`` -> :class:`Progress`;
+#: ``{phase, questions}``; ``answer`` ``{query_id, value | choice | skip: true, rater?}`` -> :class:`Progress`
+#: (``value`` rates a rating question, ``choice`` answers a comparison: a word of :data:`CHOICES`);
 #: ``web`` ``{host?, port?, allow_remote?, token?, title?}`` serves the rating page (its address on
 #: standard error) until a person has answered the told batch's questions -> :class:`Progress`.
 COMMANDS: dict[str, Callable[[AskTellSession, dict[str, Any]], dict[str, Any]]] = {
@@ -1071,6 +1191,7 @@ def handle(session: AskTellSession, command: str, request: dict[str, Any]) -> di
 
 
 __all__ = [
+    "CHOICES",
     "COMMANDS",
     "CONTEXT_FEATURES",
     "PHASES",
@@ -1082,5 +1203,6 @@ __all__ = [
     "RemoteTask",
     "SessionError",
     "Status",
+    "comparison_choice",
     "handle",
 ]
