@@ -225,7 +225,12 @@ def main(argv: list[str] | None = None) -> None:
             table.append(summarise(rows[setting], oracles[task]))
             payload["runs"] += rows[setting]
         payload["runs"] += list(oracles[task].values())
-    text = format_table(table, oracles) + f"\ntotal wall time {time.perf_counter() - start:.0f} s (one thread)"
+    total = sum(r["seconds"] for r in payload["runs"])
+    text = format_table(table, oracles) + (
+        f"\nruns' wall time {total:.0f} s in all (s/seed and cpu s per run: wall and process time, one thread,"
+        f" up to four benchmark processes beside other work on two shared cores); this invocation"
+        f" {time.perf_counter() - start:.0f} s (finished runs are read back)"
+    )
     payload["table"] = table
     save(args.stem, text, payload, machine=machine)
 
