@@ -187,8 +187,8 @@ class _FiniteFlow(torch.autograd.Function):
             else:
                 u = mdp.expected_by_action(lam)
             step = torch.exp(policy[..., t, :, :], out=pi) if ctx.log_space else policy[..., t, :, :]
-            g = torch.mul(visits[..., t, :].unsqueeze(-2), u, out=grad_policy[..., t, :, :])
-            if ctx.log_space:
-                g.mul_(step)
-            lam = torch.sum(torch.mul(step, u, out=pi_u), -2).add_(grad[..., t, :])
+            torch.mul(step, u, out=pi_u)
+            # d/d log pi = D pi u reuses pi u; d/d pi = D u.
+            torch.mul(visits[..., t, :].unsqueeze(-2), pi_u if ctx.log_space else u, out=grad_policy[..., t, :, :])
+            lam = torch.sum(pi_u, -2).add_(grad[..., t, :])
         return grad_policy, lam, None, None
