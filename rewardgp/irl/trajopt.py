@@ -11,8 +11,9 @@ All trajectories of a call are optimised together by the shared L-BFGS minimiser
 their (independent) objectives, which costs one batched rollout per evaluation. Where the
 dynamics chain many steps (a double integrator behind a steering angle, as when driving) L-BFGS
 approaches the optimum slowly and leaves gradients the Laplace likelihood would read as noise;
-a few damped Newton steps (:func:`newton_polish`), which reuse IOC's structured solve for
-``H^-1 g``, then make the examples stationary.
+there a short L-BFGS run reaches the basin and damped Newton steps (:func:`newton_polish`),
+which reuse IOC's structured solve for ``H^-1 g``, make each example stationary, stopping per
+trajectory when its Newton decrement is at the rounding level of its return.
 """
 
 from __future__ import annotations
@@ -26,16 +27,24 @@ from rewardgp._progress import progress as _progress
 from rewardgp.irl._report import ObjectiveReport
 from rewardgp.irl.ioc import (
     ControlTask,
+    StageDerivatives,
     StageReward,
     Trajectories,
     TrueRewardTask,
     action_gradient,
-    input_derivatives,
+    grad_and_hessian,
     laplace_terms,
     linearize,
-    stage_derivatives,
 )
 from rewardgp.optim import Interval, minimize
+
+#: L-BFGS iterations of :func:`optimize_controls` on its own.
+LBFGS_ITERATIONS = 1000
+#: L-BFGS iterations of :func:`optimize_controls` before Newton steps (a task's ``newton_steps``):
+#: enough to reach the basin Newton converges in. On driving (64 paths, aggressive) the best of 4
+#: starts per scene returned the same to 9 digits after 100 as after 1000, for a tenth of the time
+#: (README, "Continuous inverse optimal control").
+LBFGS_ITERATIONS_BEFORE_NEWTON = 100
 
 
 def task_reward(task: TrueRewardTask) -> StageReward:
@@ -50,7 +59,7 @@ def optimize_controls(
     starts: Tensor,
     init_controls: Tensor,
     *,
-    max_iter: int = 1000,
+    max_iter: int | None = None,
     tolerance_grad: float = 1e-9,
     bounded: bool = True,
     newton_steps: int | None = None,
@@ -65,11 +74,13 @@ def optimize_controls(
         starts: ``N x d_x`` start states.
         init_controls: ``N x T x d_u`` initial controls (strictly inside the task's
             ``control_bound``, when it has one).
-        max_iter: L-BFGS iterations.
+        max_iter: L-BFGS iterations; ``None``: :data:`LBFGS_ITERATIONS`, or
+            :data:`LBFGS_ITERATIONS_BEFORE_NEWTON` where Newton steps follow.
         tolerance_grad: Stop when every gradient entry is below this.
         bounded: Keep controls inside the task's ``control_bound`` (if any) by a box transform.
-        newton_steps: Damped Newton steps after L-BFGS (:func:`newton_polish`); by default the
-            task's ``newton_steps`` attribute, or none. Not used with a control bound.
+        newton_steps: Damped Newton steps after L-BFGS (:func:`newton_polish`, at most; each
+            trajectory stops when stationary); by default the task's ``newton_steps``
+            attribute, or none. Not used with a control bound.
         progress: Show progress, one step per objective evaluation, then one per Newton step
             (``None``: unless ``REWARDGP_PROGRESS=0``).
         desc: What the progress line calls this.
@@ -80,6 +91,10 @@ def optimize_controls(
     bound = getattr(task, "control_bound", None) if bounded else None
     constraints = {"u": Interval(-bound, bound)} if bound is not None else None
     starts = starts.detach()
+    steps = getattr(task, "newton_steps", 0) if newton_steps is None else newton_steps
+    steps = steps if bound is None else 0
+    if max_iter is None:
+        max_iter = LBFGS_ITERATIONS_BEFORE_NEWTON if steps else LBFGS_ITERATIONS
 
     def objective(params: dict[str, Tensor]) -> Tensor:
         return -reward.returns(task, Trajectories(starts, params["u"])).sum()
@@ -95,8 +110,7 @@ def optimize_controls(
             history_size=50,
         )
     controls = result.params["u"]
-    steps = getattr(task, "newton_steps", 0) if newton_steps is None else newton_steps
-    if steps and bound is None:
+    if steps:
         polished = newton_polish(
             task, reward, Trajectories(starts, controls), steps=steps, progress=progress, desc=f"{desc}: Newton"
         )
@@ -128,7 +142,8 @@ def newton_polish(
         reward: The reward to maximise.
         trajectories: Where to start (e.g. what L-BFGS found).
         steps: Newton steps at most.
-        tolerance: Stop when every gradient entry is below this.
+        tolerance: A trajectory stops when every entry of its gradient is below this; the
+            steps stop when all have.
         progress: Show progress, one step per Newton step (``None``: unless ``REWARDGP_PROGRESS=0``).
         desc: What the progress line calls this.
     """
@@ -138,37 +153,80 @@ def newton_polish(
     damping = torch.zeros(N, dtype=u.dtype, device=u.device)
     with torch.no_grad():
         current = reward.returns(task, Trajectories(starts, u))
+    active = torch.arange(N, device=u.device)
     for _ in range(steps):
-        here = Trajectories(starts, u)
-        lin = linearize(task, here)
-        with torch.no_grad():
-            states = task.rollout(starts, u)
-        stage = stage_derivatives(reward, input_derivatives(task, states), u, create_graph=False)
-        if float(action_gradient(stage, lin).abs().max()) <= tolerance:
+        if active.numel() == 0:
             break
+        # Trajectories are independent: each step works on those not yet stationary only.
+        x0, ua = starts[active], u[active]
+        lin = linearize(task, Trajectories(x0, ua))
+        with torch.no_grad():
+            states = task.rollout(x0, ua)
+        stage = stage_derivatives_in_state(task, reward, states, ua)
+        gradient = action_gradient(stage, lin).abs().amax((1, 2))
+        damp, best = damping[active], current[active]
         # Raise the damping where -H + damping I is not positive definite until it is.
         floor = 1e-6 * stage.huu.diagonal(dim1=-2, dim2=-1).abs().mean((1, 2)).clamp_min(1e-12)
         for _ in range(30):
-            terms = laplace_terms(stage, lin, dummy=damping, solve=True)
+            terms = laplace_terms(stage, lin, dummy=damp, solve=True)
             if bool(terms.feasible.all()):
                 break
-            damping = torch.where(terms.feasible, damping, torch.maximum(10.0 * damping, floor))
+            damp = torch.where(terms.feasible, damp, torch.maximum(10.0 * damp, floor))
+        # The Newton decrement -1/2 g^T H^-1 g (with the damping at most its floor, as good as
+        # undamped) predicts the step's gain; at the rounding level of the return (16 ulps) no
+        # step can raise it, and the trajectory is done, as it is below the gradient tolerance.
+        rounding = 16 * torch.finfo(u.dtype).eps * best.abs().clamp_min(1.0)
+        settled = terms.feasible & (damp <= floor) & (-0.5 * terms.quadratic <= rounding)
+        done = (gradient <= tolerance) | settled
         h = torch.where(terms.feasible[:, None, None], terms.h, torch.zeros_like(terms.h))
-        improved = torch.zeros(N, dtype=torch.bool, device=u.device)
-        new_u = u.clone()
+        improved = done.clone()  # a finished trajectory takes no step
+        new_u = ua.clone()
         for a in (1.0, 0.5, 0.25, 0.125):
-            candidate = u - a * h
+            candidate = ua - a * h
             with torch.no_grad():
-                value = reward.returns(task, Trajectories(starts, candidate))
-            better = terms.feasible & ~improved & (value > current)
+                value = reward.returns(task, Trajectories(x0, candidate))
+            better = terms.feasible & ~improved & (value > best)
             new_u[better] = candidate[better]
-            current = torch.where(better, value, current)
+            best = torch.where(better, value, best)
             improved |= better
-        u = new_u
-        damping = torch.where(improved, damping / 10.0, torch.maximum(10.0 * damping, floor))
+        u[active], current[active] = new_u, best
+        damping[active] = torch.where(improved, damp / 10.0, torch.maximum(10.0 * damp, floor))
+        active = active[~done]
         bar.update(1)
     bar.close()
     return Trajectories(starts, u)
+
+
+def stage_derivatives_in_state(
+    task: ControlTask, reward: StageReward, states: Tensor, controls: Tensor
+) -> StageDerivatives:
+    """The stage reward's gradient and Hessian in the state and the control, by autograd on
+    ``x -> reward.state(task.reward_inputs(x))`` directly.
+
+    The same derivatives as :func:`rewardgp.irl.ioc.stage_derivatives` of
+    :func:`rewardgp.irl.ioc.input_derivatives` (the chain rule's ``J^T H_z J + sum_k g_k H_k`` is
+    the Hessian of the composition), without their graph to the reward's parameters: one
+    backward pass per state dimension instead of one per pair of reward input and state
+    dimension (16 instead of 102 for driving), which is what a Newton step of trajectory
+    optimisation needs.
+
+    Args:
+        task: The task (its ``reward_inputs``).
+        reward: The stage reward.
+        states: ``N x T x d_x`` states ``x_1..x_T``.
+        controls: ``N x T x d_u``.
+    """
+    with torch.enable_grad():
+        x = states.detach().requires_grad_(True)
+        (gx,) = torch.autograd.grad(reward.state(task.reward_inputs(x)).sum(), x, create_graph=True)
+        rows = []
+        for i in range(x.shape[-1]):
+            row = None
+            if gx.requires_grad:
+                (row,) = torch.autograd.grad(gx[..., i].sum(), x, retain_graph=True, allow_unused=True)
+            rows.append(torch.zeros_like(x) if row is None else row)
+    gu, huu = grad_and_hessian(reward.control, controls, False)
+    return StageDerivatives(gx=gx.detach(), gu=gu, hxx=torch.stack(rows, dim=-2), huu=huu)
 
 
 def best_of_starts(
@@ -177,7 +235,7 @@ def best_of_starts(
     starts: Tensor,
     inits: Tensor,
     *,
-    max_iter: int = 1000,
+    max_iter: int | None = None,
     progress: bool | None = None,
     desc: str = "trajectory optimisation",
 ) -> Tensor:
@@ -188,7 +246,7 @@ def best_of_starts(
         reward: The reward to maximise.
         starts: ``N x d_x``.
         inits: ``R x N x T x d_u`` initial controls.
-        max_iter: L-BFGS iterations.
+        max_iter: L-BFGS iterations (:func:`optimize_controls`).
         progress: Show progress (:func:`optimize_controls`).
         desc: What the progress line calls this.
 
