@@ -26,7 +26,7 @@ import torch
 from rewardgp._registry import Registry
 from rewardgp.irl.demonstrations import Demonstration, sample_demonstrations
 from rewardgp.irl.gpirl import GPIRLConfig, gpirl
-from rewardgp.irl.maxent import maxent_irl
+from rewardgp.irl.maxent import DEFAULT_L2, maxent_irl
 from rewardgp.irl.metrics import expected_value_difference
 from rewardgp.irl.soft_vi import soft_value_iteration
 from rewardgp.logging import RunLogger, write_json
@@ -53,6 +53,8 @@ class IRLExperiment:
         seed: Seeds the world, the demonstrations and the learner.
         determinism: The probability that an action does what it says.
         discount: The MDP's discount.
+        l2: MaxEnt: the weight of the Gaussian prior ``l2/2 ||w||^2`` on the reward weights
+            (:data:`rewardgp.irl.maxent.DEFAULT_L2`; 0 for none, as the toolkit).
         inducing: GPIRL: demonstrated states plus random ones up to this many.
         restarts: GPIRL: random starts of the inducing rewards.
         threads: torch's thread count.
@@ -69,6 +71,7 @@ class IRLExperiment:
     seed: int = 0
     determinism: float = 0.7
     discount: float = 0.9
+    l2: float = DEFAULT_L2
     inducing: int = 64
     restarts: int = 5
     threads: int = 1
@@ -82,6 +85,8 @@ class IRLExperiment:
             raise ValueError(f"demos must be >= 1 and transfers >= 0; got {self.demos}, {self.transfers}")
         if self.size < 2:
             raise ValueError(f"size must be >= 2; got {self.size}")
+        if not self.l2 >= 0:
+            raise ValueError(f"l2 must be >= 0; got {self.l2}")
         if self.demo_length is not None and self.demo_length < 1:
             raise ValueError(f"demo_length must be >= 1 or None; got {self.demo_length}")
 
@@ -134,7 +139,7 @@ def _maxent(
         if logger is not None:
             logger.scalars({"maxent/objective_per_evaluation": value}, evaluation)
 
-    result = maxent_irl(world.mdp, world.features, demos, progress=cfg.progress, callback=log_objective)
+    result = maxent_irl(world.mdp, world.features, demos, l2=cfg.l2, progress=cfg.progress, callback=log_objective)
     return result, [-v for v in result.optimization.values]
 
 

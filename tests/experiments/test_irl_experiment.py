@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 from rewardgp.experiments.irl import IRLExperiment, run
@@ -74,3 +75,16 @@ def test_hydra_command_line_runs_gpirl_on_highway(tmp_path):
     )
     summary = _check_run_dir(run_dir, 1)
     assert summary["method"] == "gpirl" and summary["env"] == "highway" and summary["states"] == 8 * 3 * 4
+
+
+def test_maxent_prior_weight_reaches_the_fit_and_a_negative_one_is_refused():
+    from rewardgp.experiments.irl import run_protocol
+
+    def weights(l2: float) -> torch.Tensor:
+        cfg = IRLExperiment(method="maxent", size=6, demos=4, transfers=0, progress=False, l2=l2)
+        return run_protocol(cfg).result.weights
+
+    # A stronger prior shrinks the weights (the penalised optimum's norm falls with l2).
+    assert float(weights(5.0).norm()) < float(weights(0.3).norm()) < float(weights(0.0).norm())
+    with pytest.raises(ValueError, match="l2 must be >= 0; got -1.0"):
+        IRLExperiment(l2=-1.0)
