@@ -384,12 +384,16 @@ OFFLINE_VARIANTS = {
 }
 
 
+OFFLINE_SIZES = (10, 30)
+
+
 def section_offline(args) -> tuple[str, dict]:
+    """The offline table (module docstring) for ``args.tasks``; each fit is also printed as a log line."""
     from rewardgp.models import build_model
 
-    sizes = (10, 30)
+    sizes = OFFLINE_SIZES
     results: dict[str, dict[str, dict[int, list]]] = {}
-    for task in TASKS:
+    for task in args.tasks:
         noise = noise_of(task)
         results[task] = {v: {m: [] for m in sizes} for v in OFFLINE_VARIANTS}
         for seed in OFFLINE_SEEDS:
@@ -416,27 +420,55 @@ def section_offline(args) -> tuple[str, dict]:
                     rmse = float(((mean - target) ** 2).mean().sqrt() / reward.std())
                     nll = float((0.5 * torch.log(2 * math.pi * var) + 0.5 * (mean - target) ** 2 / var).mean())
                     results[task][variant][m].append(
-                        {"rmse": rmse, "nll": nll, "cpu": fit_cpu, "wall": time.perf_counter() - wall}
+                        {"seed": seed, "rmse": rmse, "nll": nll, "cpu": fit_cpu, "wall": time.perf_counter() - wall}
                     )
                     print(task, seed, m, variant, f"rmse {rmse:.3f} nll {nll:.3f} cpu {fit_cpu:.2f}", flush=True)
+    return offline_text(results), results
+
+
+def offline_from_logs(paths: list[str]) -> dict[str, dict[str, dict[int, list]]]:
+    """The offline results from the log lines of :func:`section_offline` runs (several processes,
+    or one stopped before its end: the fits it finished)."""
+    results: dict[str, dict[str, dict[int, list]]] = {}
+    for path in paths:
+        for line in Path(path).read_text().splitlines():
+            head, sep, tail = line.partition(" rmse ")
+            if not sep or head.count(" ") < 3:
+                continue
+            task, seed, m, variant = head.split(" ", 3)
+            rmse, _, nll, _, cpu = tail.split(" ")
+            entry = results.setdefault(task, {v: {k: [] for k in OFFLINE_SIZES} for v in OFFLINE_VARIANTS})
+            entry[variant][int(m)].append(
+                {"seed": int(seed), "rmse": float(rmse), "nll": float(nll), "cpu": float(cpu)}
+            )
+    return results
+
+
+def offline_text(results: dict[str, dict[str, dict[int, list]]]) -> str:
+    """The offline table of ``results``: medians over the seeds each cell has."""
     lines = [
-        f"offline: m rated rollouts (true reward + the expert's noise) of an oracle run's library (grasp 25, via point "
-        f"40 iterations x 30), seeds {', '.join(str(s) for s in OFFLINE_SEEDS)}; RMSE / reward std and mean negative "
-        "log predictive density on 400 held-out rollouts of the same library (median over seeds); fit CPU s"
+        "offline: m rated rollouts (true reward + the expert's noise) of an oracle run's library (grasp 25, via point "
+        "40 iterations x 30); RMSE / reward std and mean negative log predictive density on 400 held-out rollouts "
+        "of the same library (median over seeds); fit CPU s"
     ]
-    for task in TASKS:
-        head = f"{task:30}" + "".join(f"{f'm={m} rmse':>11} {'nlpd':>8}" for m in sizes) + f" {'fit cpu s (m=30)':>17}"
+    for task, variants in results.items():
+        seeds = sorted({x["seed"] for cells in variants.values() for r in cells.values() for x in r})
+        head = f"{task + ' (seeds ' + ', '.join(map(str, seeds)) + ')':30}"
+        head += "".join(f"{f'm={m} rmse':>11} {'nlpd':>8}" for m in OFFLINE_SIZES) + f" {'fit cpu s (m=30)':>17}"
         lines += ["", head, "-" * len(head)]
         for variant in OFFLINE_VARIANTS:
             cells = ""
-            for m in sizes:
-                r = results[task][variant][m]
-                cells += (
-                    f"{statistics.median(x['rmse'] for x in r):>11.3f} {statistics.median(x['nll'] for x in r):>8.2f}"
-                )
-            cpu = statistics.median(x["cpu"] for x in results[task][variant][sizes[-1]])
-            lines.append(f"{variant:30}{cells} {cpu:>17.2f}")
-    return "\n".join(lines), results
+            for m in OFFLINE_SIZES:
+                r = variants[variant][m]
+                if not r:
+                    cells += f"{'-':>11} {'-':>8}"
+                    continue
+                rmse = statistics.median(x["rmse"] for x in r)
+                cells += f"{rmse:>11.3f} {statistics.median(x['nll'] for x in r):>8.2f}"
+            last = variants[variant][OFFLINE_SIZES[-1]]
+            cpu = f"{statistics.median(x['cpu'] for x in last):>17.2f}" if last else f"{'-':>17}"
+            lines.append(f"{variant:30}{cells} {cpu}")
+    return "\n".join(lines)
 
 
 # --------------------------------------------------------------------------- main
@@ -460,6 +492,8 @@ def main() -> None:
     parser.add_argument("--section", default="all", choices=["all", "offline", "loop", "transfer", "time"])
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS))
+    parser.add_argument("--tasks", nargs="+", default=list(TASKS), help="the offline section's tasks")
+    parser.add_argument("--offline-logs", nargs="+", default=[], help="only redraw the offline table from these logs")
     args = parser.parse_args()
     set_threads(1)
     if args.section == "time":  # one run of each model, to size the rest
@@ -478,6 +512,10 @@ def main() -> None:
                 )
         return
     sections = ["offline", "loop", "transfer"] if args.section == "all" else [args.section]
+    if args.offline_logs:  # the offline table from the log lines of offline runs
+        results = offline_from_logs(args.offline_logs)
+        write({"offline": (offline_text(results), results)})
+        return
     if "offline" in sections:
         write({"offline": section_offline(args)})
     payload = None
