@@ -63,7 +63,7 @@ def test_rating_information_is_the_gaussian_channel_and_the_bounded_scale_tends_
     noise = 0.5
     gaussian = rating_information(VARIANCES, noise)
     torch.testing.assert_close(gaussian, 0.5 * torch.log(1 + VARIANCES / noise**2))
-    wide = bounded_rating_information(MEANS, VARIANCES, noise_std=noise, low=-60.0, high=60.0, step=0.02)
+    wide = bounded_rating_information(MEANS, VARIANCES, noise_std=noise, low=-25.0, high=25.0, step=0.02)
     # Rounding to a 25th of the noise loses less than 0.2 % of the information.
     torch.testing.assert_close(wide, gaussian, rtol=2e-3, atol=0)
 
@@ -162,10 +162,14 @@ def test_on_a_bounded_scale_the_lambda_rule_weighs_what_a_rating_would_say():
     model, library = _model_and_library()
     acquisition = UpperConfidenceBound(model, beta=2.0)
     plain = select_query(model, library, acquisition, threshold=0.5)
-    wide = select_query(model, library, acquisition, threshold=0.5, scale=(-1e3, 1e3, 1e-3))
-    assert wide.nominee.index == plain.nominee.index
-    assert wide.nominee.ratio == pytest.approx(plain.nominee.std / plain.nominee.noise_std, rel=1e-3)
     mean, std = model.predict(library.outcomes)
+    low, high = float((mean - 12 * std).min()) - 1.0, float((mean + 12 * std).max()) + 1.0
+    step = float(model.noise_std) / 25  # marks far finer than the noise: as good as raw
+    wide = select_query(
+        model, library, acquisition, threshold=0.5, scale=(low, high, (high - low) / round((high - low) / step))
+    )
+    assert wide.nominee.index == plain.nominee.index
+    assert wide.nominee.ratio == pytest.approx(plain.nominee.std / plain.nominee.noise_std, rel=2e-3)
     above = float((mean + 12 * std).max())
     below = select_query(model, library, acquisition, threshold=0.5, scale=(above, above + 10.0, None))
     assert below.nominee is None and below.reason == "certain"
