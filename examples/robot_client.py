@@ -10,8 +10,10 @@ session's command line, in JSON, and executes what it is asked on a simulated ro
   the target (x, y) and the effort (squared joint travel). With ``--record`` it also films
   each rollout (an animated GIF, which the web rater shows).
 - ``tell``: the outcomes (and the joint trajectories, and the recordings) go back.
-- ``answer``: for each question the session asks (which rollout was how good), a programmed
-  rater answers: the true cost, which the learner never sees, with a little noise.
+- ``answer``: for each question the session asks, a programmed rater answers by the true
+  cost, which the learner never sees, with a little noise: how good one rollout was (a rating),
+  or, with ``--feedback comparisons`` or ``mixed``, which of two rollouts was better (a
+  comparison: ``"first"``, the left one, ``"second"`` or ``"equal"``).
 
 The policy update happens in the session when the last question of an iteration is answered.
 Stop the script (or the session's process) at any time: run it again with the same session
@@ -20,6 +22,7 @@ directory and it continues where it stopped, the same batch, the same questions.
     .venv/bin/python examples/robot_client.py runs/asktell/arm                 # one long-lived session process
     .venv/bin/python examples/robot_client.py runs/asktell/arm --transport commands   # a process per command
     .venv/bin/python examples/robot_client.py runs/asktell/arm --iterations 20 --record
+    .venv/bin/python examples/robot_client.py runs/asktell/arm_mixed --feedback mixed   # ratings and comparisons
 
 Transports: ``serve`` starts ``python -m trainers.asktell SESSION_DIR serve CONFIG`` once and
 writes one JSON request per line to it (what a ROS bridge would do); ``commands`` runs
@@ -101,6 +104,27 @@ def rate(outcome: list[float], *, query_id: int, seed: int) -> float:
     return -true_cost(outcome) + noise
 
 
+EQUAL_BAND = 0.01  # true costs closer than this (after the noise) are "about equal"
+
+
+def compare(first: list[float], second: list[float], *, query_id: int, seed: int) -> str:
+    """The same rater comparing two rollouts: ``"first"`` (left), ``"second"`` (right) or ``"equal"``."""
+    noise = random.Random(f"{seed}:{query_id}").gauss(0.0, 0.02)
+    gap = true_cost(second) - true_cost(first) + noise  # > 0: the first costs less
+    return "equal" if abs(gap) < EQUAL_BAND else ("first" if gap > 0 else "second")
+
+
+def answer(question: dict[str, Any], *, seed: int) -> dict[str, Any]:
+    """The ``answer`` request for an open question: a ``value`` for a rating, a ``choice`` for a comparison."""
+    query_id = question["query_id"]
+    if question["question"] == "comparison":  # both rollouts' outcomes (and recordings) come with it
+        return {
+            "query_id": query_id,
+            "choice": compare(question["outcome"], question["second_outcome"], query_id=query_id, seed=seed),
+        }
+    return {"query_id": query_id, "value": rate(question["outcome"], query_id=query_id, seed=seed)}
+
+
 # ---------------------------------------------------------------------- talking to the session
 class SessionRefused(RuntimeError):
     """The session refused a request (nothing was changed there); the message says why."""
@@ -162,8 +186,9 @@ class Commands:
         pass
 
 
-def session_config(*, iterations: int, rollouts: int, seed: int) -> dict[str, Any]:
-    """The session: 2-d targets, 2 joint angles, 3 outcome features; the arm starts bent, exploring."""
+def session_config(*, iterations: int, rollouts: int, seed: int, feedback: str = "ratings") -> dict[str, Any]:
+    """The session: 2-d targets, 2 joint angles, 3 outcome features; the arm starts bent, exploring.
+    ``feedback``: what the person is asked, ``ratings``, ``comparisons`` or ``mixed`` (the loop picks)."""
     return {
         "context_dim": 2,
         "parameter_dim": 2,
@@ -175,7 +200,12 @@ def session_config(*, iterations: int, rollouts: int, seed: int) -> dict[str, An
         "outcome_names": ["dx", "dy", "effort"],
         "seed": seed,
         "iterations": iterations,
-        "loop": {"rollouts_per_iteration": rollouts, "threshold": 1.0, "max_queries_per_iteration": 3},
+        "loop": {
+            "rollouts_per_iteration": rollouts,
+            "threshold": 1.0,
+            "max_queries_per_iteration": 3,
+            "feedback": feedback,
+        },
     }
 
 
@@ -187,12 +217,17 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--transport", choices=("serve", "commands"), default="serve")
     parser.add_argument("--record", action="store_true", help="film each rollout (GIF, needs Pillow)")
+    parser.add_argument(
+        "--feedback", choices=("ratings", "comparisons", "mixed"), default="ratings", help="what the person is asked"
+    )
     args = parser.parse_args(argv)
 
     work = Path(tempfile.mkdtemp(prefix="robot_client_"))
     config_file = work / "config.json"
     config_file.write_text(
-        json.dumps(session_config(iterations=args.iterations, rollouts=args.rollouts, seed=args.seed))
+        json.dumps(
+            session_config(iterations=args.iterations, rollouts=args.rollouts, seed=args.seed, feedback=args.feedback)
+        )
     )
     session = (Serve if args.transport == "serve" else Commands)(args.session_dir, config_file)
     try:
@@ -201,9 +236,7 @@ def main(argv: list[str] | None = None) -> None:
         print(f"session {args.session_dir}: iteration {status['iteration']} of {status['iterations']}, {phase}")
         while phase != "done":
             if phase == "answer":  # the loop waits on these questions: answer the first
-                q = questions[0]
-                value = rate(q["outcome"], query_id=q["query_id"], seed=args.seed)
-                progress = session.call("answer", query_id=q["query_id"], value=value)
+                progress = session.call("answer", **answer(questions[0], seed=args.seed))
             else:  # "ask" or "tell": a batch asked before and not told comes again, the same
                 batch = session.call("ask")
                 outcomes, paths, recordings = [], [], []
@@ -222,7 +255,10 @@ def main(argv: list[str] | None = None) -> None:
                 u = progress["update"]
                 print(f"  policy update {u['iteration']}: {u['queries']} questions so far, stopped: {u['stop_reason']}")
         final = session.call("status")
-        print(f"done: {final['iteration']} updates, {final['queries']} questions, {final['ratings']} ratings")
+        print(
+            f"done: {final['iteration']} updates, {final['queries']} questions, {final['ratings']} ratings, "
+            f"{final['comparisons']} comparisons"
+        )
     finally:
         session.close()
 

@@ -572,10 +572,14 @@ def test_the_command_line_speaks_json_and_refuses_with_status_2(tmp_path, capsys
 def test_the_example_robot_drives_a_session_from_its_own_process(tmp_path):
     session = tmp_path / "arm"
     example = [sys.executable, str(ROOT / "examples" / "robot_client.py"), str(session), "--rollouts", "6", "--record"]
+    example += ["--feedback", "mixed"]  # the client answers ratings and comparisons
     done = subprocess.run([*example, "--iterations", "1"], cwd=tmp_path, env=ENV, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     assert "iteration 0 of 1, ask" in done.stdout and "done: 1 updates" in done.stdout
     with AskTellSession.open(session) as s:
         assert s.phase == "done" and s.config.outcome_names == ["dx", "dy", "effort"]
+        assert s.config.loop.feedback == "mixed"
         assert s.store.rendering(0)[1] == "image/gif" and s.store.path_of(0).shape == (20, 2)
-        assert s.status().ratings >= 2
+        status = s.status()
+        assert status.ratings >= 2 and status.comparisons >= 1, "the example's seed asks both kinds"
+        assert status.ratings + status.comparisons == status.queries  # every question answered, none skipped
