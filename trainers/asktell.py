@@ -5,13 +5,18 @@
     python -m trainers.asktell SESSION_DIR ask [REQUEST.json]  # the next batch: {"n": 10} or {"contexts": [[...]]}
     python -m trainers.asktell SESSION_DIR tell REQUEST.json   # {"batch_id", "outcomes", "recordings"?, "paths"?}
     python -m trainers.asktell SESSION_DIR questions           # the questions the loop waits on
-    python -m trainers.asktell SESSION_DIR answer REQUEST.json # {"query_id", "value"} or {"query_id", "skip": true}
+    python -m trainers.asktell SESSION_DIR answer REQUEST.json # {"query_id", "value"} (a rating), {"query_id",
+                                                               # "choice": "first"|"second"|"equal"} (a comparison)
+                                                               # or {"query_id", "skip": true}
     python -m trainers.asktell SESSION_DIR web [REQUEST.json]  # a person answers on the web page: {"port": 8765}
     python -m trainers.asktell SESSION_DIR serve [CONFIG.json] # one process: a request per stdin line
 
-A request is a JSON file, or ``-`` for standard input. Every reply is one line of JSON on
-standard output: ``{"ok": true, "result": ...}``, or ``{"ok": false, "error": "..."}`` for a
-request refused with nothing changed (also on standard error; exit status 2). ``serve`` opens
+Each open question says what it asks: ``"question": "rating"`` (of ``rollout_id``) or, in a
+session whose ``loop.feedback`` is ``comparisons`` or ``mixed``, ``"comparison"`` (which of
+``rollout_id``, shown first or left, and ``second_rollout_id`` is better; ``second_outcome``
+and ``second_recording`` describe the second). A request is a JSON file, or ``-`` for
+standard input. Every reply is one line of JSON on standard output: ``{"ok": true, "result":
+...}``, or ``{"ok": false, "error": "..."}`` for a request refused with nothing changed (also on standard error; exit status 2). ``serve`` opens
 the session once (with ``CONFIG.json``: starting it, or reopening it with that configuration)
 and answers one request per line, ``{"command": "ask", "n": 10}``, one reply line each, the
 first reply the session's status; it ends at the end of its input or at ``{"command": "close"}``.
