@@ -8,15 +8,19 @@ loop run on the task, a session driven from outside and a session killed and res
 end with the very same policy, history and store.
 """
 
+import http.client
+import io
 import json
 import math
 import os
 import sqlite3
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from _toy import ToyTask
@@ -24,6 +28,7 @@ from _toy import ToyTask
 from rewardgp.active import ActiveConfig, ActiveRewardLearner
 from rewardgp.experiments.asktell import CHECKPOINT, STORE, AskTellConfig, AskTellSession, comparison_choice, handle
 from rewardgp.raters.feedback import ABOUT_EQUAL, FIRST_BETTER, SECOND_BETTER
+from rewardgp.raters.human import gif_bytes
 from rewardgp.raters.store import QueryClosedError, RatingStore
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -323,3 +328,75 @@ def test_a_session_killed_between_asking_and_answering_a_comparison_resumes_exac
         assert torch.equal(session.policy.covariance, reference[0].covariance)
         assert session.history == reference[1]
     assert store_contents(store) == store_contents(tmp_path / "straight" / STORE)
+
+
+# ---------------------------------------------------------------------- the web page
+def test_the_web_page_shows_both_recordings_of_a_comparison_and_commits_its_answer(tmp_path):
+    def http_call(port, method, route, body=None):
+        conn = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+        conn.request(
+            method, route, body=None if body is None else json.dumps(body), headers={"Content-Type": "application/json"}
+        )
+        response = conn.getresponse()
+        data = response.read()
+        conn.close()
+        return response.status, json.loads(data) if "json" in response.getheader("Content-Type", "") else data
+
+    cfg = config("comparisons", iterations=1, loop={**LOOP, "feedback": "comparisons", "max_queries_per_iteration": 1})
+    with AskTellSession(tmp_path / "session", cfg) as session:
+        batch = session.ask()
+        sent, files = {}, []
+        for i, rid in enumerate(batch.rollout_ids):  # a GIF of its own for every other rollout
+            if i % 2:
+                frames = np.full((2, 8, 8, 3), 30 * i, dtype=np.uint8)
+                files.append(tmp_path / f"robot_{i}.gif")
+                files[-1].write_bytes(gif_bytes(frames))
+                sent[rid] = files[-1].read_bytes()
+            else:
+                files.append(None)
+        progress = session.tell(batch.batch_id, execute(batch.to_json()), recordings=files)
+        for q in progress.questions:  # the recordings come with the question, both sides
+            assert q.is_comparison and q.second_outcome is not None
+            for rid, recording in ((q.query.rollout_id, q.recording), (q.query.second_rollout_id, q.second_recording)):
+                assert (recording is None) == (rid not in sent)
+                assert recording is None or recording.read_bytes() == sent[rid]
+
+        rater = session.web_rater(port=0, poll_ms=50, output=io.StringIO())
+        rater.start()
+        result, shown, last = {}, {}, None
+
+        def learner():
+            try:
+                result["progress"] = session.answer_with(rater)
+            except BaseException as err:
+                result["error"] = err
+
+        thread = threading.Thread(target=learner, daemon=True)
+        thread.start()
+        try:
+            while thread.is_alive():
+                status, state = http_call(rater.port, "GET", "/api/state")
+                q = state["question"]
+                if status != 200 or q is None or q["query_id"] == last:
+                    thread.join(0.02)
+                    continue
+                assert q["comparison"]
+                for rid, route in ((q["rollout_id"], q["media"]), (q["second_rollout_id"], q["second_media"])):
+                    status, media = http_call(rater.port, "GET", route)
+                    assert status == 200
+                    shown[rid] = media
+                last = q["query_id"]
+                rejected = http_call(rater.port, "POST", "/api/answer", {"query_id": last, "value": 5})
+                assert rejected[0] == 400 and "compares two rollouts" in rejected[1]["error"]
+                assert http_call(rater.port, "POST", "/api/answer", {"query_id": last, "answer": "left"})[0] == 200
+        finally:
+            rater.close()
+            thread.join(10)
+        assert "error" not in result, result.get("error")
+        assert result["progress"].update is not None and session.phase == "done"
+        answered = session.store.comparisons()
+        assert len(answered) >= 3 and {(c.rater, c.answer) for c in answered} == {("web", FIRST_BETTER)}
+        recorded = {rid for rid in shown if rid in sent}
+        assert recorded and recorded != set(shown)  # rollouts with and without a recording were compared
+        for rid, media in shown.items():  # the robot's own GIF, or the one "no recording" picture
+            assert media == sent[rid] if rid in sent else media[:6] == b"GIF89a" and media not in sent.values()
