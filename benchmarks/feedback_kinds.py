@@ -10,7 +10,8 @@ loop's default configuration (UCB, lambda 1.5, costs 1 per question):
 - ``ratings, bounded``: ratings read as clipped to the scale (grasp only: the via-point expert
   rates on no scale);
 - ``comparisons``: only comparisons (the grasp's initial questions compare random rollouts);
-- ``mixed``: per question the kind of higher mutual information per unit effort.
+- ``mixed``: per question the kind of higher mutual information per unit effort (its ratings read
+  by ``likelihood=auto``: bounded on the grasp's scale, Gaussian on the via-point task).
 
 Reported per setting: the gap to the oracle closed (mean, worst seed, and how many seeds end
 below their initial policy), questions asked (ratings + comparisons), effort, and the questions
@@ -49,7 +50,7 @@ SETTINGS: dict[str, dict[str, Any]] = {
     "ratings, gaussian": {"keys": {"feedback": "ratings", "likelihood": "gaussian"}, "scale": False},
     "ratings, bounded": {"keys": {"feedback": "ratings", "likelihood": "bounded"}, "scale": True},
     "comparisons": {"keys": {"feedback": "comparisons"}, "scale": False},
-    "mixed": {"keys": {"feedback": "mixed"}, "scale": False},
+    "mixed": {"keys": {"feedback": "mixed", "likelihood": "auto"}, "scale": False},
 }
 
 

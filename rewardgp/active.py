@@ -106,8 +106,9 @@ class ActiveConfig:
             expected information per unit of effort). The initial questions of ``comparisons``
             compare random rollouts of the first iteration.
         likelihood: How ratings are read: ``gaussian`` (as exact values, the papers' model
-            :class:`~rewardgp.models.RewardGP`), ``bounded`` (clipped at and rounded to the rater's
-            scale) or ``auto`` (bounded where the rater's scale is known: ``rater_scale``, a person).
+            :class:`~rewardgp.models.RewardGP`; the default, which ``benchmarks/feedback_kinds.py``
+            kept: see the README), ``bounded`` (clipped at and rounded to the rater's scale) or
+            ``auto`` (bounded where the rater's scale is known: ``rater_scale``, a person).
             Anything but ratings read as Gaussian learns a :class:`~rewardgp.models.feedback_gp.FeedbackGP`.
         rating_cost: A person's effort for one rating (any unit, > 0).
         comparison_cost: A person's effort for one comparison (same unit).
@@ -132,7 +133,7 @@ class ActiveConfig:
     refit_limit: int = 500
     eval_rollouts: int = 100
     feedback: str = "ratings"
-    likelihood: str = "auto"
+    likelihood: str = "gaussian"
     rating_cost: float = 1.0
     comparison_cost: float = 1.0
 

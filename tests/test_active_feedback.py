@@ -99,7 +99,7 @@ def test_mixed_asks_the_kind_of_more_information_per_effort():
 
 def test_a_known_scale_reads_ratings_as_bounded_and_gaussian_keeps_the_papers_model():
     task = ToyTask()
-    bounded, _, _ = _run(ScaledRater(task), 2)
+    bounded, _, _ = _run(ScaledRater(task), 2, likelihood="auto")
     assert bounded.likelihood == "bounded" and isinstance(bounded.model, FeedbackGP)
     assert bounded.model._int_idx.numel() > 0  # the clipped ratings are intervals
     gaussian, _, _ = _run(ScaledRater(task), 2, likelihood="gaussian")
@@ -156,7 +156,7 @@ def test_bad_feedback_settings_are_refused_before_anything_runs():
             task, ComparingRater(task), ActiveConfig(feedback="mixed"), model_factory=lambda o, r: RewardGP(o, r)
         )
     with pytest.raises(ValueError, match="acquisition=epd"):
-        ActiveRewardLearner(task, ScaledRater(task), ActiveConfig(acquisition="epd"))
+        ActiveRewardLearner(task, ScaledRater(task), ActiveConfig(acquisition="epd", likelihood="auto"))
 
 
 def test_a_checkpoint_written_before_feedback_kinds_resumes_as_gaussian_ratings_only():

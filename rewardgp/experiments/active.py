@@ -48,7 +48,7 @@ REWARD_MODEL = "reward_model.pt"
 OUTCOMES = ("features", "raw")
 
 #: The feedback keys at their defaults (left out of a run directory's binding, as before they existed).
-_FEEDBACK_DEFAULTS = {"feedback": "ratings", "likelihood": "auto", "rating_cost": 1.0, "comparison_cost": 1.0}
+_FEEDBACK_DEFAULTS = {"feedback": "ratings", "likelihood": "gaussian", "rating_cost": 1.0, "comparison_cost": 1.0}
 
 UNBOUND_KEYS = frozenset(
     {"iterations", "resume", "progress", "threads", "run_dir", "plot_every", "host", "port", "allow_remote", "token"}
@@ -229,7 +229,7 @@ def default_run_dir(config: ActiveExperiment) -> str:
 def feedback_suffix(config: ActiveConfig) -> str:
     """``""`` for ratings with the default likelihood, else ``_FEEDBACK`` and/or ``_LIKELIHOOD``."""
     parts = [config.feedback] if config.feedback != "ratings" else []
-    parts += [config.likelihood] if config.likelihood != "auto" else []
+    parts += [config.likelihood] if config.likelihood != "gaussian" else []
     return "".join(f"_{p}" for p in parts)
 
 

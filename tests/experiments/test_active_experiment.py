@@ -262,7 +262,7 @@ def test_tensorboard_shows_each_question_s_kind_and_the_effort(tmp_path):
     [
         ({"likelihood": "bounded"}, "likelihood=bounded needs the rater's scale"),
         ({"feedback": "mixed", "model": "matern"}, "learns a FeedbackGP"),
-        ({"rater_scale": [0.0, 10.0], "acquisition": "epd"}, "acquisition=epd"),
+        ({"rater_scale": [0.0, 10.0], "likelihood": "auto", "acquisition": "epd"}, "acquisition=epd"),
         ({"feedback": "comparisons", "rating_cost": -1.0}, "rating_cost must be a finite number > 0"),
     ],
 )
@@ -278,9 +278,9 @@ def test_feedback_keys_at_their_defaults_leave_the_binding_and_run_directory_as_
     assert not {"feedback", "likelihood", "rating_cost", "comparison_cost"} & set(plain.bound())
     assert replace(BASE, feedback="mixed").bound()["feedback"] == "mixed"
     assert default_run_dir(plain).endswith("_s7")
-    assert default_run_dir(replace(BASE, feedback="comparisons", likelihood="gaussian")).endswith(
-        "_s7_comparisons_gaussian"
-    )
+    assert default_run_dir(
+        replace(BASE, feedback="comparisons", likelihood="bounded", rater_scale=[0.0, 1.0])
+    ).endswith("_s7_comparisons_bounded")
 
 
 @pytest.mark.parametrize(
@@ -316,5 +316,5 @@ def test_the_trainer_asks_the_feedback_kinds_from_the_command_line(tmp_path, arg
         and summary["queries"] == summary["rating_queries"] + summary["comparison_queries"]
     )
     if "task=grasp" in args:
-        assert summary["likelihood"] == "bounded" and summary["rating_queries"] == 0
+        assert summary["rating_queries"] == 0
     assert "comparisons asked:" in done.stdout
