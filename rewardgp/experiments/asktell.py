@@ -25,8 +25,9 @@ and the same outcomes and answers learns exactly what the loop learns on the tas
 
 Questions come one at a time because each answer refits the reward model, which can change
 the next nominee: :meth:`~AskTellSession.questions` gives the questions the loop waits on
-now (the ``initial_ratings`` rollouts of the first iteration together, or in mode ``all``
-every rollout of the iteration; otherwise one), and once they are all answered the loop goes
+now (the ``initial_ratings`` rollouts of the first iteration together, or with
+``feedback=comparisons`` its initial pairs; in mode ``all`` every rollout of the iteration;
+otherwise one), and once they are all answered the loop goes
 on to the next question or to the update. Each time it goes on, the iteration's reward update
 is run again from the iteration's start, its earlier answers read from the rating store:
 exactly what a resumed run does, so a session in one process and a session reopened for
