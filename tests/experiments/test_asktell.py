@@ -476,7 +476,7 @@ def test_the_protocol_refuses_unknown_commands_and_keys(tmp_path):
             ("fly", {}, "unknown command 'fly'; the commands are status, ask, tell, questions, answer"),
             ("ask", {"count": 3}, "ask: unknown key 'count'; the keys are 'n', 'contexts'"),
             ("tell", {"batch_id": 0}, "tell: the request lacks 'outcomes'"),
-            ("answer", {"query_id": 1, "value": 1.0, "skip": True}, "either a value or skip"),
+            ("answer", {"query_id": 1, "value": 1.0, "skip": True}, "either a value (a rating), a choice"),
             ("answer", {"query_id": 1, "skip": "yes"}, "skip must be true or false"),
             ("status", [], "the request must be a JSON object"),
         ]
