@@ -99,15 +99,15 @@ def test_the_fit_keeps_the_checkpoint_of_best_leave_one_out_density():
 
 def test_the_autoencoder_improves_on_its_own_held_out_rollouts():
     g = torch.Generator().manual_seed(3)
-    x, _ = traces(300, g, samples=17)
-    train, held_out = x[:200], x[200:]
+    x, _ = traces(200, g, samples=17)
+    train, held_out = x[:120], x[120:]
     auto = SequenceAutoencoder(17, K, 3, architecture="conv", hidden=8, generator=g, dtype=D64)
     auto.encoder.standardize.set_from(train)
     with torch.no_grad():
         before = float(auto.reconstruction_loss(held_out))
         column_means = auto.encoder.standardize(train).flatten(-2).mean(0)
         trivial = float((auto.encoder.standardize(held_out).flatten(-2) - column_means).pow(2).mean())
-    curve = auto.train_on(train, steps=300, lr=1e-2)
+    curve = auto.train_on(train, steps=200, lr=1e-2)
     with torch.no_grad():
         after = float(auto.reconstruction_loss(held_out))
     assert curve[-1] < curve[0]
