@@ -292,6 +292,16 @@ class FeedbackGP(Model):
         has_ratings = values.numel() > 0  # the rating scale: prior mean, spread, sigma_n
         centre = float(values.mean()) if has_ratings else 0.0
         spread = float(values.std()) if values.numel() > 1 and float(values.std()) > 0 else 1.0
+        self._scale: tuple[float, float] | None = None
+        if bounded is not None:
+            # On a known scale the latent reward's units come from the scale, not from the values:
+            # clipped ratings pile up at an end (often all equal at first), so their spread says
+            # nothing about the reward's. The unit is the standard deviation of a rating spread
+            # evenly over [low, high]; the prior mean starts at the ratings' mean and gets a weak
+            # N((low + high) / 2, ((high - low) / 2)^2) prior (below every clipped rating it would
+            # otherwise run away to -inf).
+            spread = (high - low) / math.sqrt(12.0)
+            self._scale = (low, high)
 
         self._points = points
         if input_transform is None and normalize_inputs:
@@ -612,6 +622,11 @@ class FeedbackGP(Model):
         if self._priors:  # LogNormal(-4, 1) on sigma_n^2 / spread^2 (RewardGP's, in its units)
             log_v = 2 * (self.log_rating_noise - math.log(self._spread))
             evidence = evidence - log_v - 0.5 * (log_v + 4.0) ** 2 - _LOG_SQRT_2PI
+            if self._scale is not None:  # N(mid, (half range)^2) on the prior mean, a rating on the scale
+                low, high = self._scale
+                half = 0.5 * (high - low)
+                z = (self.prior_mean - 0.5 * (low + high)) / half
+                evidence = evidence - 0.5 * z**2 - math.log(half) - _LOG_SQRT_2PI
         return evidence
 
     def update(self) -> None:
