@@ -324,6 +324,18 @@ class FeedbackGP(Model):
                     lambda m, v: m._set_outputscale(v),
                 )
                 covar_module.outputscale = torch.tensor(math.exp(3.0), **like)
+            elif priors and bounded is not None:
+                # Ratings clipped at one end do not identify the reward's variation either: with
+                # all of them at ``low`` the evidence grows as the outputscale shrinks to 0 (a
+                # certain, flat reward). On a known scale the reward varies on the scale's order:
+                # LogNormal(0, 1) on the outputscale in units of spread^2 (the spread of a rating
+                # even on the scale), what standardised ratings give RewardGP.
+                covar_module.register_prior(
+                    "outputscale_prior",
+                    LogNormalPrior(loc=2 * math.log(spread), scale=1.0),
+                    lambda m: m.outputscale,
+                    lambda m, v: m._set_outputscale(v),
+                )
         self.covar_module = covar_module.to(**like)
         noise = spread / 3 if rating_noise is None else float(rating_noise)
         if comparison_noise is None:

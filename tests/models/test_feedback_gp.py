@@ -267,3 +267,50 @@ def test_censoring_clipped_ratings_beats_taking_them_as_exact():
     with torch.no_grad():
         errors = [(m.posterior(x).mean.squeeze(-1) - f).pow(2).mean().sqrt() for m in (censored, naive)]
     assert errors[0] < 0.1 and errors[0] < 0.7 * errors[1], errors
+
+
+def _failed_grasps(low, high, seed):
+    """Six ratings clipped to ``low`` at outcomes ``2e-4`` apart, and two more (one clipped):
+    the start of a grasp run, where every failed grasp is rated the bottom of the scale."""
+    g = torch.Generator().manual_seed(seed)
+    base = torch.rand(1, 3, generator=g, dtype=D64)
+    x = torch.cat([base + 2e-4 * torch.rand(6, 3, generator=g, dtype=D64), torch.rand(2, 3, generator=g, dtype=D64)])
+    values = torch.tensor([0.0] * 7 + [0.04], dtype=D64) * (high - low) + low
+    return x, BoundedRatings(torch.arange(8), values, low=low, high=high)
+
+
+@pytest.mark.parametrize("seed", [7, 8])
+def test_clipped_ratings_at_near_duplicate_outcomes_keep_the_noise_in_the_scales_units(seed):
+    """Clipped ratings carry no information about the rating noise; the noise stays near its
+    prior's mode in the scale's units (LogNormal(-4, 1) on sigma_n^2 / u^2, u = (high - low) /
+    sqrt(12) the spread of a rating even on the scale: mode u exp(-5/2)), not a fraction of the
+    clipped values' spread, and the mean at the failures says "at most low", within half a range."""
+    low, high = 0.0, 10.0
+    x, bounded = _failed_grasps(low, high, seed)
+    model = FeedbackGP(x, bounded=bounded).fit()
+    mode = (high - low) / math.sqrt(12.0) * math.exp(-2.5)
+    assert mode / 3 < float(model.rating_noise) < 3 * mode
+    with torch.no_grad():
+        mean = model.posterior(x[:6]).mean.squeeze(-1)
+    assert bool((mean <= low + 0.05 * (high - low)).all()) and bool((mean >= low - 0.5 * (high - low)).all())
+
+
+def test_bounded_ratings_are_equivariant_under_a_change_of_scale():
+    """All ratings clipped to the bottom: [0, 10] and [2, 3] (ratings mapped affinely) give the
+    same posterior in the scale's units: the units come from the scale, not from the values. Nor
+    does the reward's variation collapse (the evidence of all-"at most low" grows as the
+    outputscale shrinks): away from the ratings the posterior's spread is of the scale's order."""
+    x, ten = _failed_grasps(0.0, 10.0, 9)
+    ten = BoundedRatings(ten.indices, torch.zeros(8, dtype=D64), low=0.0, high=10.0)
+    one = BoundedRatings(ten.indices, ten.values / 10 + 2, low=2.0, high=3.0)
+    means, stds = [], []
+    for bounded in (ten, one):
+        model = FeedbackGP(x, bounded=bounded).fit()
+        with torch.no_grad():
+            posterior = model.posterior(torch.rand(5, 3, generator=torch.Generator().manual_seed(1), dtype=D64))
+        scale = bounded.high - bounded.low
+        means.append((posterior.mean.squeeze(-1) - bounded.low) / scale)
+        stds.append(posterior.variance.squeeze(-1).sqrt() / scale)
+    torch.testing.assert_close(means[0], means[1], atol=1e-4, rtol=0)
+    torch.testing.assert_close(stds[0], stds[1], atol=1e-4, rtol=0)
+    assert bool((stds[0] > 0.05).all()), stds[0]
