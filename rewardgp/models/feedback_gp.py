@@ -172,7 +172,10 @@ class FeedbackGP(Model):
     ``PairwiseGP`` (probit, unit noise per item).
 
     The latent reward is in rating units: the prior mean ``m`` (learned when there are
-    ratings) and outputscale start at the ratings' mean and variance. It is a BoTorch
+    ratings) starts at the ratings' mean, and the outputscale at their variance, or with
+    bounded ratings at ``u^2``, ``u = (high - low) / sqrt(12)`` the spread of a rating even on
+    the scale (clipped values pile up at an end and hide the reward's spread); ``u`` is then
+    the unit of the noise's start, prior and floor too. It is a BoTorch
     ``Model``: analytic and Monte Carlo acquisition functions take it.
 
     Example:
@@ -211,7 +214,7 @@ class FeedbackGP(Model):
             normalize_inputs: Without ``input_transform``, scale inputs by the points' bounds
                 to the unit cube.
             rating_noise: The initial ``sigma_n`` (rating units); default a third of the
-                ratings' standard deviation.
+                ratings' standard deviation (with bounded ratings, of ``u``).
             comparison_noise: ``s``, the comparison noise on the difference (initial value);
                 default ``sqrt(2)`` times the initial ``sigma_n`` with ratings (a comparison read as
                 the difference of two ratings), ``sqrt(2)`` without (unit noise per item).
@@ -219,10 +222,12 @@ class FeedbackGP(Model):
                 (with comparisons alone it is not identifiable from the outputscale).
             priors: Weak priors, as :class:`~rewardgp.models.RewardGP`'s: the default kernel's
                 lengthscale prior and ``LogNormal(-4, 1)`` on ``sigma_n^2`` in units of the
-                ratings' variance. Without them a handful of raw ratings is often interpolated
-                (``sigma_n -> 0``).
+                ratings' variance (``u^2`` with bounded ratings, which also get
+                ``LogNormal(0, 1)`` on the default kernel's outputscale in units of ``u^2`` and
+                ``N((low + high) / 2, ((high - low) / 2)^2)`` on the prior mean). Without them a
+                handful of raw ratings is often interpolated (``sigma_n -> 0``).
             noise_lower: Lower bound of ``sigma_n`` in units of the ratings' standard
-                deviation (and of ``s``, absolute): the mode search needs ``W`` bounded.
+                deviation (of ``u`` with bounded ratings) (and of ``s``, absolute): the mode search needs ``W`` bounded.
             ard: With the default kernel, one lengthscale per outcome dimension.
 
         Raises:
