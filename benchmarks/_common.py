@@ -347,6 +347,26 @@ def run_all(jobs: list[dict[str, Any]], workers: int, *, attempts: int = 3) -> l
     raise AssertionError("unreachable")
 
 
+def oracle_runs(
+    task: str, base: ActiveConfig, seeds: list[int], iterations: int, workers: int, *, root: Path
+) -> dict[int, dict[str, Any]]:
+    """The oracle's run of each seed (REPS on the true reward, the ceiling a gap is closed to), cached under ``root``."""
+    config = with_acquisition(base, "oracle")
+    jobs = [
+        {
+            "task": task,
+            "config": config,
+            "seed": s,
+            "iterations": iterations,
+            "root": root,
+            "name": "oracle",
+            "noise": None,
+        }
+        for s in seeds
+    ]
+    return {r["seed"]: r for r in run_all(jobs, workers)}
+
+
 def summarise(rows: list[dict[str, Any]], oracle: dict[int, dict[str, Any]]) -> list[dict[str, Any]]:
     """Per row label: final return (mean, se), ratings asked, ratings until 95 %, gap closed
     (against the oracle run of the same seed)."""

@@ -32,6 +32,7 @@ from benchmarks._common import (
     machine_text,
     make_task,
     mean_se,
+    oracle_runs,
     run_all,
     save,
     set_threads,
@@ -56,12 +57,6 @@ def job(config: ActiveConfig, seed: int, iterations: int, name: str, noise: floa
         "name": name,
         "noise": noise,
     }
-
-
-def oracle_runs(base: ActiveConfig, seeds: list[int], iterations: int, workers: int) -> dict[int, dict[str, Any]]:
-    cfg = with_acquisition(base, "oracle")
-    rows = run_all([job(cfg, s, iterations, "oracle") for s in seeds], workers)
-    return {r["seed"]: r for r in rows}
 
 
 def plot_curves(rows: list[dict[str, Any]], oracle: dict[int, dict[str, Any]], path: Path, title: str) -> None:
@@ -159,7 +154,7 @@ def section_table(
     args, base: ActiveConfig, section: str, variants: dict[str, dict[str, Any]], noise: dict[str, float] | None = None
 ) -> None:
     seeds = list(range(args.seed_offset, args.seed_offset + args.seeds))
-    oracle = oracle_runs(base, seeds, args.iterations, args.workers)
+    oracle = oracle_runs(TASK, base, seeds, args.iterations, args.workers, root=RUNS)
     jobs = []
     for label, change in variants.items():
         cfg = replace(base, **change)

@@ -39,10 +39,13 @@ from typing import Any
 
 import torch
 
-from benchmarks._common import format_table, machine_text, save, set_threads, summarise
+from benchmarks._common import format_table, machine_text, oracle_runs, save, set_threads, summarise
 from rewardgp.models import gp
 
 RUNS = Path("runs/benchmarks/demo_speed")
+#: The tables' task and where the oracles of benchmarks/active_reward.py are cached (shared with it).
+TASK = "via_point"
+ACTIVE_REWARD_RUNS = Path("runs/benchmarks/active_reward")
 RULES = {"exhaustive": gp.EXHAUSTIVE_REFITS, "rule": gp.REFIT_RULE}
 
 
@@ -287,7 +290,6 @@ def rule_run(rule_name: str, job: dict[str, Any]) -> dict[str, Any]:
 
 
 def section_tables(args: argparse.Namespace) -> None:
-    from benchmarks.active_reward import TASK, oracle_runs
     from rewardgp.active import ActiveConfig
 
     base = ActiveConfig()
@@ -315,7 +317,7 @@ def section_tables(args: argparse.Namespace) -> None:
         from joblib import Parallel, delayed
 
         rows = Parallel(n_jobs=args.workers, verbose=5)(delayed(rule_run)(*j) for j in jobs)
-    oracle = oracle_runs(base, seeds, args.iterations, args.workers)
+    oracle = oracle_runs(TASK, base, seeds, args.iterations, args.workers, root=ACTIVE_REWARD_RUNS)
     table = summarise(rows, oracle)
     title = (
         f"active-reward rows under both refit rules: {args.iterations} iterations x 30 rollouts, seeds "
