@@ -279,6 +279,7 @@ class ViaPointTask(EpisodicTask):
             The matplotlib ``Figure``.
         """
         import matplotlib.pyplot as plt
+        from matplotlib.collections import LineCollection
         from matplotlib.patches import Circle, Rectangle
 
         if rollouts.paths is None:
@@ -299,14 +300,16 @@ class ViaPointTask(EpisodicTask):
         start = points[0, 0] if len(shown) else self.arm.joint_positions(self.start_posture).cpu()
         ax.plot(start[:, 0], start[:, 1], "-o", color="k", lw=2, ms=3, label="start posture")
         colours = plt.cm.viridis(torch.linspace(0, 1, max(len(shown), 1)).numpy())
-        for i in range(len(shown)):
-            ee = points[i, :, -1]
-            ax.plot(ee[:, 0], ee[:, 1], "-", color=colours[i], lw=1, alpha=0.6)
-            ax.plot(*ee[self.via_step].tolist(), "o", color=colours[i], ms=3)
-            if i < postures:
-                for t, shade in ((self.via_step, "0.55"), (-1, "0.3")):
-                    arm = points[i, t]
-                    ax.plot(arm[:, 0], arm[:, 1], "-o", color=shade, lw=1.2, ms=2)
+        if len(shown):
+            # One collection for all paths and one for their via-time points: an artist per rollout
+            # made the plot a third of a run's logging time (benchmarks/demo_speed.py).
+            ee = points[:, :, -1].numpy()  # n x T x 2
+            ax.add_collection(LineCollection(ee, colors=colours, linewidths=1, alpha=0.6, label="end-effector paths"))
+            ax.scatter(ee[:, self.via_step, 0], ee[:, self.via_step, 1], color=colours, s=9, zorder=2)
+        for i in range(min(postures, len(shown))):
+            for t, shade in ((self.via_step, "0.55"), (-1, "0.3")):
+                arm = points[i, t]
+                ax.plot(arm[:, 0], arm[:, 1], "-o", color=shade, lw=1.2, ms=2)
         if len(shown):
             ax.scatter(contexts[:, 0], contexts[:, 1], marker="x", color="tab:red", s=25, label="via points", zorder=3)
         goal = self.goal.cpu()

@@ -166,7 +166,13 @@ def test_plot_and_render(task, generator):
     rollouts = task.execute(contexts, task.context_features(contexts) @ W0.T)
     fig = task.plot(rollouts)
     ax = fig.axes[0]
-    assert len(ax.lines) >= 4  # at least one end-effector path per rollout
+    from matplotlib.collections import LineCollection
+
+    (paths,) = [c for c in ax.collections if isinstance(c, LineCollection)]
+    ends = task.arm.joint_positions(rollouts.paths.to(task.dtype))[:, :, -1]  # n x T x 2
+    assert len(paths.get_segments()) == 4  # one end-effector path per rollout, each as executed
+    for drawn, path in zip(paths.get_segments(), ends, strict=True):
+        np.testing.assert_allclose(drawn, path.numpy(), atol=1e-6)
     fig2, ax2 = plt.subplots()
     assert task.plot(rollouts, ax=ax2) is fig2
     plt.close("all")
