@@ -376,6 +376,23 @@ class FeedbackGP(Model):
         return self._points
 
     @property
+    def feedback(self) -> dict[str, Ratings | BoundedRatings | Comparisons | None]:
+        """The feedback the model was built on, as given: ``ratings``, ``bounded``, ``comparisons``."""
+        return dict(self._feedback)
+
+    @property
+    def options(self) -> dict[str, Any]:
+        """The keyword arguments it was built with, past ``points`` and the feedback (a kernel or
+        input transform given is the model's copy: :meth:`new_like` copies it again)."""
+        return dict(self._config)
+
+    @property
+    def own_modules(self) -> bool:
+        """Whether it was given its own ``covar_module`` or ``input_transform`` (code, which a
+        saved file does not hold: :func:`rewardgp.models.io.load_reward_model` needs a factory)."""
+        return self._config["covar_module"] is not None or self._config["input_transform"] is not None
+
+    @property
     def datapoints(self) -> Tensor:
         """The points under ``PairwiseGP``'s name, which BoTorch's preference acquisitions read (EUBO)."""
         return self._points
