@@ -12,6 +12,7 @@ reparametrisation (REPS steps its temperature in its logarithm).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import torch
@@ -50,7 +51,8 @@ def newton(
     Args:
         derivatives: The value (``b``), gradient (``b x d``) and a positive semi-definite
             Hessian (``b x d x d``; a Gauss-Newton-like approximation that is exact at the
-            minimum keeps the convergence quadratic) at ``x`` (``b x d``).
+            minimum keeps the convergence quadratic) at ``x`` (``b x d``). The Hessian is
+            the solver's to overwrite (its damping goes onto its diagonal in place).
         x0: ``b x d`` starting points.
         max_iter: Newton iterations.
         tolerance_grad: Stop when the largest gradient entry is below this.
@@ -84,7 +86,7 @@ def newton(
         f, g, h = derivatives(x)
         values = [f]
         iterations, reason, converged = 0, f"iteration budget reached ({max_iter})", False
-        if not bool((torch.isfinite(f) & torch.isfinite(g).all(-1)).all()):
+        if not math.isfinite(float(f.sum()) + float(g.sum())):  # a nan or inf anywhere
             return _result(x, f, values, 0, False, "non-finite objective at the start")
         slack = rounding * f.abs().clamp_min(1.0)  # value changes below this are rounding
         flat = rounding * slack
@@ -92,7 +94,7 @@ def newton(
             g_rows = g.abs().amax(-1)
             gmax = float(g_rows.max())
             newton_step = _solve(h, g, regularisation * g_rows if regularisation else None)  # the step is minus this
-            decrement = (g * newton_step).sum(-1)  # g^T H^{-1} g
+            decrement = torch.linalg.vecdot(g, newton_step)  # g^T H^{-1} g
             if gmax <= tolerance_grad:
                 reason, converged = f"gradient below tolerance ({gmax:.2e} <= {tolerance_grad:.0e})", True
             elif iterations >= _ROUNDING_CHECK and not bool(((g_rows > tolerance_grad) & (decrement > flat)).any()):
@@ -138,7 +140,7 @@ def _solve(h: Tensor, g: Tensor, damping: Tensor | None) -> Tensor:
         curvature = h[..., 0] if damping is None else h[..., 0] + damping.unsqueeze(-1)
         return g / curvature.clamp_min(torch.finfo(h.dtype).tiny ** 0.5)
     if damping is not None:
-        h = h + torch.diag_embed(damping.unsqueeze(-1).expand_as(g))
+        h.diagonal(dim1=-2, dim2=-1).add_(damping.unsqueeze(-1))
     solution, info = torch.linalg.solve_ex(h, g)
     if bool(info.any()):
         eye = torch.eye(h.shape[-1], dtype=h.dtype, device=h.device)

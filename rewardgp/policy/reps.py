@@ -25,10 +25,11 @@ from rewardgp._checks import as_tensor, check_finite
 from rewardgp.optim import OptimizeResult, newton
 from rewardgp.policy.gaussian import LinearGaussianPolicy
 
-# Newton stops at a gradient of 1e-6 and takes one more, unevaluated, step: over 360 problems
-# (random rewards and features, 30-100 samples, 0-4 context dimensions, epsilon 0.1-1, and
-# benchmarks/reps_speed.py's) the gradient after it was at most 3.3e-12 (1e-9 before, evaluated).
-_TOLERANCE = 1e-6
+# Newton stops at a gradient of 1e-4 and takes one more, unevaluated, step: over 360 problems
+# (random rewards and features, 30-100 samples, 0-4 context dimensions, epsilon 0.1-1) the
+# gradient after it was at most 4.8e-8 and the weights within 6.9e-9 of a solve to 1e-12, with
+# 3.75 evaluations a solve on average (at 1e-6: 3.4e-12, 1.2e-12 and 4.40 evaluations).
+_TOLERANCE = 1e-4
 _REGULARISATION = 0.3  # of the Newton step; fewest iterations over a grid of problems and epsilons
 _MAX_STEP = 50.0  # of a Newton step in log eta or in a standardised alpha (a vanishing curvature)
 
@@ -156,6 +157,7 @@ def _derivatives(
     *,
     phi_hat: Tensor | None = None,
     log_eta: bool = False,
+    buffer: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """:func:`dual_derivatives` (``eta`` is ``b x 1``), written for few tensor operations: at
     30-100 samples each costs more in dispatch than in arithmetic.
@@ -165,6 +167,12 @@ def _derivatives(
     ``log_eta`` the derivatives are in ``(y, alpha)``, ``eta = exp(y)``: ``dg/dy = eta dg/deta``
     and the Gauss-Newton-like Hessian ``J H J = Cov_p(A, phi) / eta`` (the dropped term
     ``dg/dy`` vanishes at the minimum, so the convergence stays quadratic).
+
+    Both come from one ``b x n x (1 + k)`` matrix ``v_i = (d - A_i, -phi(s_i))`` (``A_i / eta``
+    and ``c`` in place of ``A_i`` and ``eta c`` without ``log_eta``, ``d`` the first gradient
+    entry's constant): its p-mean is the gradient (less ``phi_hat``) and its p-covariance,
+    which neither the shift nor the sign changes, over eta the Hessian. ``buffer`` is that
+    matrix with ``-phi`` already in its last ``k`` columns; the first is overwritten.
     """
     b, (n, k) = eta.shape[0], features.shape
     advantage = rewards if k == 0 else torch.addmm(rewards, alpha, features.mT, alpha=-1)  # b x n
@@ -173,27 +181,25 @@ def _derivatives(
         z, offset = u, epsilon + log_q
     else:
         z, offset = u + log_q, epsilon
-    z_max = z.amax(-1, keepdim=True)
-    w = torch.exp(z - z_max)
-    total = w.sum(-1, keepdim=True)
-    p = w / total
-    c = torch.log(total) + (z_max + offset)  # eps + log sum_i q_i exp(A_i / eta), b x 1
+    log_total = torch.logsumexp(z, -1, keepdim=True)
+    p = torch.exp(z - log_total)
+    c = log_total + offset  # eps + log sum_i q_i exp(A_i / eta), b x 1
     eta_c = eta * c
-    v = (advantage if log_eta else u).unsqueeze(-1)
-    if k:
-        v = torch.cat([v, features.expand(b, n, k)], -1)  # b x n x (1 + k)
+    first = eta_c - advantage if log_eta else c - u  # b x n
+    if k == 0:
+        v = first.unsqueeze(-1)
+    elif buffer is not None:
+        v = buffer
+        v[..., 0] = first
+    else:
+        v = torch.cat([first.unsqueeze(-1), features.neg().expand(b, n, k)], -1)
     mean = p.unsqueeze(1) @ v  # E_p[v], b x 1 x (1 + k)
     centred = v - mean
     hessian = centred.mT @ ((p / eta).unsqueeze(-1) * centred)
-    first = eta_c if log_eta else c
-    value = eta_c.squeeze(-1)
-    if k == 0:
-        return value, first - mean.squeeze(1), hessian
-    if phi_hat is None:
-        gradient = mean.squeeze(1).neg()
-        gradient[:, :1] += first
+    value, gradient = eta_c.squeeze(-1), mean.squeeze(1)
+    if phi_hat is None or k == 0:
         return value, gradient, hessian
-    gradient = torch.cat([first, phi_hat.expand(b, k)], -1) - mean.squeeze(1)
+    gradient[:, 1:] += phi_hat
     return value + alpha @ phi_hat, gradient, hessian
 
 
@@ -213,8 +219,8 @@ class _StandardDual:
     def __init__(self, rewards: Tensor, features: Tensor, log_q: Tensor | None, epsilon: float) -> None:
         self.epsilon = epsilon
         self.log_q = log_q
-        self.shift = rewards.mean(-1, keepdim=True)
-        self.scale = rewards.std(-1, keepdim=True).clamp_min(1e-12)
+        scale, self.shift = torch.std_mean(rewards, -1, keepdim=True)
+        self.scale = scale.clamp_min(1e-12)
         self.r = (rewards - self.shift) / self.scale
         n, k = features.shape
         self.uniform_log_q: Tensor | float = -math.log(n) if log_q is None else log_q
@@ -225,14 +231,23 @@ class _StandardDual:
             free = features[:, k - len(self.kept) :]  # a view, as for a constant first column
         else:
             free = features[:, self.kept]
-        self.centre = free.mean(0) if log_q is None else torch.exp(log_q) @ free
-        self.spread = free.std(0) if free.shape[1] else free.new_ones(0)
+        if not free.shape[1]:
+            self.spread, self.centre = free.new_ones(0), free.new_zeros(0)
+        elif log_q is None:
+            self.spread, self.centre = torch.std_mean(free, 0)
+        else:
+            self.spread, self.centre = free.std(0), torch.exp(log_q) @ free
         self.free = (free - self.centre) / self.spread
+        #: The derivatives' ``b x n x (1 + k)`` matrix, ``-free`` in its last ``k`` columns.
+        self.buffer = torch.cat([rewards.new_empty(n, 1), self.free.neg()], -1).expand(rewards.shape[0], n, -1)
+        self.buffer = self.buffer.contiguous()
 
     def derivatives(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Value, gradient and (Gauss-Newton-like) Hessian in ``(y, alpha)``."""
         eta = torch.exp(x[:, :1])
-        return _derivatives(eta, x[:, 1:], self.r, self.free, self.uniform_log_q, self.epsilon, log_eta=True)
+        return _derivatives(
+            eta, x[:, 1:], self.r, self.free, self.uniform_log_q, self.epsilon, log_eta=True, buffer=self.buffer
+        )
 
     def start(self) -> Tensor:
         """``(y, alpha)`` of the small-epsilon limit, ``b x (1 + k)``.
@@ -251,7 +266,7 @@ class _StandardDual:
             weighted = free if q is None else free * (n * q).unsqueeze(-1)
             gram = weighted.mT @ free
             gram.diagonal().add_(1e-8 * n)
-            alpha = torch.linalg.solve(gram, (r @ weighted).mT).mT
+            alpha = torch.linalg.solve_ex(gram, (r @ weighted).mT)[0].mT
             residual = torch.addmm(r, alpha, free.mT, alpha=-1)
         # The residuals' q-mean is zero (rewards and features are centred by it).
         square = residual * residual
