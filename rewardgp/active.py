@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import torch
@@ -333,7 +333,9 @@ class ActiveRewardLearner:
         #: The bounded likelihood's ``(low, high, step)``, else ``None``.
         self.scale = scale if self.likelihood == "bounded" else None
         #: Whether the reward model is a FeedbackGP (anything but ratings read as Gaussian).
-        self.feedback_model = config.mode != "oracle" and (config.feedback != "ratings" or self.scale is not None)
+        self.feedback_model = config.mode != "oracle" and (
+            config.feedback != "ratings" or self.scale is not None or isinstance(reward_model, FeedbackGP)
+        )
         if self.feedback_model:
             _check_feedback_setup(config, rater, reward_model=reward_model, model_factory=model_factory)
         self.acquisition_factory = acquisition_factory
@@ -369,6 +371,8 @@ class ActiveRewardLearner:
         self.question_kinds: list[str] = []
         self.skipped: set[int] = set()
         self._model_points = torch.zeros(0, dtype=torch.long)  # a FeedbackGP's points (library indices)
+        if self.feedback_model and isinstance(reward_model, FeedbackGP):
+            _check_transfer(reward_model, self.scale)
         self.batches: list[tuple[LinearGaussianPolicy, Tensor]] = []  # (policy that drew, library indices)
         self.iteration = 0
         self._eval_contexts_drawn: Tensor | None = None
@@ -566,7 +570,9 @@ class ActiveRewardLearner:
     def _feedback_data(self) -> tuple[Tensor, dict[str, Any]] | None:
         """A FeedbackGP's data: the library indices of its points (every rated or compared outcome,
         in library order) and its feedback (``ratings`` or ``bounded``, ``comparisons``); ``None``
-        while fewer than two outcomes were answered about."""
+        while fewer than two outcomes were answered about. A transferred FeedbackGP's points come
+        first (:meth:`_feedback_outcomes`) and its feedback stays in every refit, before this run's;
+        with it, ``None`` until this run has an answer."""
         library = self.library
         used = library.rated.clone()
         pairs, ties = [], []
@@ -579,14 +585,16 @@ class ActiveRewardLearner:
             ties.append(c.answer == ABOUT_EQUAL)
             used[i] = used[j] = True
         points = used.nonzero().squeeze(-1)
-        if points.numel() < 2:
+        transferred = self.reward_model if isinstance(self.reward_model, FeedbackGP) else None
+        offset = 0 if transferred is None else transferred.points.shape[0]
+        if points.numel() + offset < 2 or points.numel() == 0:
             return None
         position = torch.full((len(library),), -1, dtype=torch.long, device=library.device)
-        position[points] = torch.arange(points.numel(), device=library.device)
+        position[points] = offset + torch.arange(points.numel(), device=library.device)
         rated = library.rated[points]
         feedback: dict[str, Any] = {}
         if bool(rated.any()):
-            at, values = rated.nonzero().squeeze(-1), library.ratings[points][rated]
+            at, values = offset + rated.nonzero().squeeze(-1), library.ratings[points][rated]
             if self.scale is None:
                 feedback["ratings"] = Ratings(at, values)
             else:
@@ -597,18 +605,31 @@ class ActiveRewardLearner:
                 position[torch.tensor(pairs, dtype=torch.long, device=library.device)],
                 ties=torch.tensor(ties, dtype=torch.bool, device=library.device),
             )
+        if transferred is not None:
+            feedback = _merged_feedback(transferred.feedback, feedback, device=library.device)
         return points, feedback
 
+    def _feedback_outcomes(self, points: Tensor) -> Tensor:
+        """The FeedbackGP's points: a transferred FeedbackGP's, then ``library.outcomes[points]``."""
+        outcomes = self.library.outcomes[points]
+        if isinstance(self.reward_model, FeedbackGP):
+            return torch.cat([self.reward_model.points.to(outcomes), outcomes])
+        return outcomes
+
     def _new_feedback_model(self, points: Tensor, feedback: dict[str, Any]) -> FeedbackGP:
-        """An unfitted FeedbackGP on ``library.outcomes[points]``: the construction a resume repeats."""
-        return FeedbackGP(self.library.outcomes[points], ard=self.config.ard, **feedback)
+        """An unfitted FeedbackGP on :meth:`_feedback_outcomes`: the construction a resume repeats
+        (a transferred FeedbackGP's configuration, else the paper's kernel)."""
+        outcomes = self._feedback_outcomes(points)
+        if isinstance(self.reward_model, FeedbackGP):
+            return self.reward_model.new_like(outcomes, **feedback)
+        return FeedbackGP(outcomes, ard=self.config.ard, **feedback)
 
     def _refit_feedback_model(self) -> None:
         data = self._feedback_data()
         if data is None:
             return
         points, feedback = data
-        outcomes = self.library.outcomes[points]
+        outcomes = self._feedback_outcomes(points)
         if self.model is None:
             self.model = self._new_feedback_model(points, feedback).fit()
         elif self.model.num_observations >= self.config.refit_limit:  # keep the hyperparameters
@@ -662,7 +683,7 @@ class ActiveRewardLearner:
         model = self.model
         if self.config.mode == "random":
             return RandomScores(model, generator=self.generator)
-        trained = self.library.outcomes[self._model_points] if self.feedback_model else self._training_data()[0]
+        trained = self.model.points if self.feedback_model else self._training_data()[0]
         return self.acquisition(
             model,
             incumbent(model, trained),
@@ -768,12 +789,14 @@ class ActiveRewardLearner:
             return rating, "no candidates" if rating is None else "query"
         values = evaluate_on(acquisition, library.outcomes[index])
         top = index[torch.argsort(values, descending=True, stable=True)[:PAIR_POOL]]
-        points = self._model_points
-        best = points[int(torch.argmax(model.predict(library.outcomes[points])[0]))]
+        points = self._model_points  # this run's answered outcomes (a transferred model's are not in the library)
+        if points.numel():
+            best = points[int(torch.argmax(model.predict(library.outcomes[points])[0]))]
+            top = torch.cat([top, best.reshape(1)])
         selection = select_pair(
             model,
             library,
-            torch.cat([top, best.reshape(1)]),
+            top,
             noise_std=float(model.comparison_noise),
             threshold=cfg.threshold,
             asked=self._compared(),
@@ -956,7 +979,7 @@ class ActiveRewardLearner:
             "skipped": sorted(self.skipped),
             "batches": [((b.weights, b.covariance), i) for b, i in self.batches],
             "rater": self.rater.state_dict() if hasattr(self.rater, "state_dict") else None,
-            "reward_model_ratings": None if self.reward_model is None else int(self.reward_model.ratings.numel()),
+            "reward_model_ratings": _transferred_count(self.reward_model),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -976,7 +999,7 @@ class ActiveRewardLearner:
                 f"the checkpoint read ratings as {state.get('likelihood', 'gaussian')}; this learner reads them as "
                 f"{self.likelihood} (the rater's scale differs): resume with the same rater"
             )
-        mine = None if self.reward_model is None else int(self.reward_model.ratings.numel())
+        mine = _transferred_count(self.reward_model)
         if state.get("reward_model_ratings") != mine:
             raise ValueError(
                 f"the checkpoint started from a reward model with {state.get('reward_model_ratings')} ratings; "
@@ -992,10 +1015,13 @@ class ActiveRewardLearner:
         self.model = None
         self._model_points = torch.zeros(0, dtype=torch.long)
         if state["model"] is not None and self.feedback_model:
-            points, feedback = self._feedback_data()
-            self.model = self._new_feedback_model(points, feedback)
-            self.model.load_checkpoint(state["model"])
-            self._model_points = points
+            data = self._feedback_data()
+            if data is None:  # no answer yet: the transferred model as it was given
+                self.model = self.reward_model
+            else:
+                self.model = self._new_feedback_model(*data)
+                self.model.load_checkpoint(state["model"])
+                self._model_points = data[0]
         elif state["model"] is not None:
             self.model = self._new_model(*self._training_data())
             self.model.load_state_dict(state["model"])
@@ -1041,12 +1067,56 @@ class ActiveRewardLearner:
 
 
 def _check_reward_model(model: Any, task: EpisodicTask) -> None:
-    if not isinstance(model, RewardGP):
-        raise ValueError(f"reward_model must be a fitted RewardGP; got {type(model).__name__}")
+    if not isinstance(model, RewardGP | FeedbackGP):
+        raise ValueError(f"reward_model must be a fitted RewardGP or FeedbackGP; got {type(model).__name__}")
     if model.outcome_dim != task.outcome_dim:
         raise ValueError(
             f"reward_model must model the task's {task.outcome_dim} outcome features; got {model.outcome_dim}"
         )
+
+
+def _transferred_count(model: RewardGP | FeedbackGP | None) -> int | None:
+    """The observations a transferred reward model holds (a checkpoint records it), or ``None``."""
+    if model is None:
+        return None
+    return model.num_observations if isinstance(model, FeedbackGP) else int(model.ratings.numel())
+
+
+def _check_transfer(model: FeedbackGP, scale: tuple[float, float, float | None] | None) -> None:
+    """A transferred FeedbackGP's bounded ratings and this run's must be on one scale (one likelihood)."""
+    bounded = model.feedback["bounded"]
+    if bounded is None or scale is None:
+        return
+    theirs = (float(bounded.low), float(bounded.high), None if bounded.step is None else float(bounded.step))
+    if theirs != tuple(scale):
+        raise ValueError(
+            f"the reward_model's bounded ratings are on the scale (low, high, step) = {theirs}, this run's on {scale}: "
+            "rate on the same scale, or pass likelihood=gaussian"
+        )
+
+
+def _merged_feedback(old: dict[str, Any], new: dict[str, Any], *, device: torch.device) -> dict[str, Any]:
+    """A transferred FeedbackGP's feedback (indices into its points) followed by this run's (whose
+    indices already count the transferred points), kind by kind."""
+    merged: dict[str, Any] = {}
+    for kind in ("ratings", "bounded", "comparisons"):
+        a, b = old.get(kind), new.get(kind)
+        if a is None or b is None:
+            given = a if b is None else b
+            if given is not None:
+                merged[kind] = given
+            continue
+        if kind == "comparisons":
+            ties_a = torch.zeros(len(a.pairs), dtype=torch.bool) if a.ties is None else torch.as_tensor(a.ties)
+            merged[kind] = Comparisons(
+                torch.cat([torch.as_tensor(a.pairs).to(device), b.pairs]),
+                ties=torch.cat([ties_a.to(device), b.ties]),
+            )
+            continue
+        indices = torch.cat([torch.as_tensor(a.indices).to(device), b.indices])
+        values = torch.cat([torch.as_tensor(a.values).to(b.values), b.values])
+        merged[kind] = Ratings(indices, values) if kind == "ratings" else replace(b, indices=indices, values=values)
+    return merged
 
 
 def _hyperparameter_log(model: RewardGP) -> dict[str, float]:
@@ -1077,8 +1147,12 @@ def _check_feedback_setup(
             f"feedback={config.feedback!r} asks for comparisons, and {asker.rater_name(rater)} cannot compare "
             "two rollouts: pass feedback=ratings, or give it compare(first, second)"
         )
-    if reward_model is not None:
-        raise ValueError(f"a reward_model to start from is a RewardGP of ratings; {what} learns a FeedbackGP")
+    if isinstance(reward_model, RewardGP):
+        raise ValueError(
+            f"this reward_model to start from is a RewardGP of ratings read as Gaussian; {what} learns a FeedbackGP: "
+            "start from a FeedbackGP's file (a run with comparisons or a rater's scale saves one), or pass "
+            "feedback=ratings likelihood=gaussian"
+        )
     if model_factory is not None:
         raise ValueError(
             f"model_factory builds a RewardGP from ratings; {what} learns a FeedbackGP (its kernel: the "

@@ -85,7 +85,9 @@ class ActiveExperiment(ActiveConfig):
         model: The reward model: a registered name (:data:`rewardgp.models.MODELS`) or the
             import path of your own factory ``(outcomes, ratings, **model_options) -> RewardGP``.
         model_options: Keyword arguments of the model's factory.
-        reward_model: A saved reward model (``reward_model.pt`` of a run) to start from.
+        reward_model: A saved reward model (``reward_model.pt`` of a run) to start from: a
+            RewardGP's (ratings read as Gaussian), or a FeedbackGP's (a run with comparisons or
+            bounded ratings), whose feedback then stays in every refit of a FeedbackGP.
         seed: Seeds the learner, the rater's noise and the evaluation (each its own stream).
         iterations: Policy updates (may grow when a run is resumed).
         run_dir: Where everything goes (``None``: ``runs/active_reward/TASK_ACQUISITION_lTHRESHOLD_sSEED``).
@@ -179,11 +181,6 @@ class ActiveExperiment(ActiveConfig):
             raise ValueError(
                 "acquisition=epd conditions a RewardGP on fantasy ratings; with the rater's scale known "
                 "likelihood=auto reads ratings as bounded (a FeedbackGP): pass likelihood=gaussian or another acquisition"
-            )
-        if self.reward_model is not None and self.uses_feedback_model(scale_known=self.scale_known):
-            raise ValueError(
-                "a reward_model to start from is a RewardGP of ratings read as Gaussian; pass "
-                "feedback=ratings likelihood=gaussian with it"
             )
         if self.run_dir is None:
             object.__setattr__(self, "run_dir", default_run_dir(self))
@@ -524,7 +521,7 @@ def run(
         ValueError: A resume that changes a bound key or shrinks ``iterations``, or a
             ``run_dir`` in use by another process.
     """
-    from rewardgp.models.io import load_reward_model, save_reward_model
+    from rewardgp.models.io import load_reward_model, save_reward_model, saveable
 
     run_dir = Path(config.run_dir)
     torch.set_num_threads(config.threads)
@@ -550,7 +547,7 @@ def run(
         loop = config.loop()
 
         def save_model(learner: ActiveRewardLearner, stats: IterationStats) -> None:
-            if learner.model is not None and getattr(learner.model, "spec", None) is not None:
+            if learner.model is not None and saveable(learner.model):
                 save_reward_model(learner.model, run_dir / REWARD_MODEL)
             if on_iteration is not None:
                 on_iteration(learner, stats)
