@@ -79,6 +79,7 @@ class DeepKernelRewardGP(RewardGP):
         covar_module: Kernel | None = None,
         ard: bool = True,
         priors: bool = True,
+        steps: int = 600,
     ) -> None:
         """A deep-kernel reward GP on ``(outcomes, ratings)``, unfitted (call :meth:`fit`).
 
@@ -96,7 +97,10 @@ class DeepKernelRewardGP(RewardGP):
             covar_module: The kernel on the ``p`` features; default a scaled squared exponential.
             ard: With the default kernel, one lengthscale per feature.
             priors: The log-normal prior on the noise (see :class:`RewardGP`).
+            steps: AdamW steps of each :meth:`fit` (the fit's cost is proportional to it).
         """
+        if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
+            raise ValueError(f"steps must be an integer >= 0; got {steps!r}")
         default_parts = feature_extractor is None and covar_module is None
         outcomes = torch.as_tensor(outcomes)
         if feature_extractor is None:
@@ -118,7 +122,11 @@ class DeepKernelRewardGP(RewardGP):
             normalize_inputs=normalize_inputs,
         )
         self.feature_extractor = feature_extractor
-        self._config.update(feature_extractor=feature_extractor, feature_dim=feature_dim, hidden=tuple(hidden))
+        #: AdamW steps of each :meth:`fit`.
+        self.fit_steps = steps
+        self._config.update(
+            feature_extractor=feature_extractor, feature_dim=feature_dim, hidden=tuple(hidden), steps=steps
+        )
         if default_parts and type(self) is DeepKernelRewardGP:
             self.spec = ModelSpec(
                 "deep_kernel",
@@ -129,6 +137,7 @@ class DeepKernelRewardGP(RewardGP):
                     "normalize_inputs": bool(normalize_inputs),
                     "ard": bool(ard),
                     "priors": bool(priors),
+                    "steps": int(steps),
                 },
             )
             self._factory = deep_kernel_reward_gp
@@ -148,7 +157,7 @@ class DeepKernelRewardGP(RewardGP):
         z = self.feature_extractor(x)
         return MultivariateNormal(self.mean_module(z), self.covar_module(z))
 
-    def fit(self, *, steps: int = 600, lr: float = 0.01, weight_decay: float = 0.1) -> DeepKernelRewardGP:
+    def fit(self, *, steps: int | None = None, lr: float = 0.01, weight_decay: float = 0.1) -> DeepKernelRewardGP:
         """Train network and hyperparameters jointly on the exact marginal likelihood.
 
         AdamW for a fixed number of full-batch steps, weight decay on the network only:
@@ -156,10 +165,11 @@ class DeepKernelRewardGP(RewardGP):
         decay with a fixed budget generalised better here than early stopping.
 
         Args:
-            steps: Full-batch AdamW steps.
+            steps: Full-batch AdamW steps; ``None``: the model's ``steps``.
             lr: The learning rate.
             weight_decay: Decoupled weight decay of the network's weights.
         """
+        steps = self.fit_steps if steps is None else steps
         if steps < 0:
             raise ValueError(f"steps must be >= 0; got {steps}")
         mll = ExactMarginalLogLikelihood(self.likelihood, self)
@@ -180,7 +190,9 @@ class DeepKernelRewardGP(RewardGP):
         return self
 
 
-@MODELS.register("deep_kernel", help="a tanh MLP under a squared exponential (kwargs: feature_dim, hidden, seed, ...)")
+@MODELS.register(
+    "deep_kernel", help="a tanh MLP under a squared exponential (kwargs: feature_dim, hidden, seed, steps, ...)"
+)
 def deep_kernel_reward_gp(
     outcomes: Tensor,
     ratings: Tensor,
@@ -192,6 +204,7 @@ def deep_kernel_reward_gp(
     normalize_inputs: bool = True,
     ard: bool = True,
     priors: bool = True,
+    steps: int = 600,
 ) -> DeepKernelRewardGP:
     """The model ``"deep_kernel"``: :class:`DeepKernelRewardGP` with its default network and kernel.
 
@@ -206,6 +219,7 @@ def deep_kernel_reward_gp(
         normalize_inputs: Apply ``Normalize`` before the network.
         ard: One lengthscale per feature.
         priors: The log-normal prior on the noise (see :class:`RewardGP`).
+        steps: AdamW steps of each fit.
     """
     return DeepKernelRewardGP(
         outcomes,
@@ -217,4 +231,5 @@ def deep_kernel_reward_gp(
         normalize_inputs=normalize_inputs,
         ard=ard,
         priors=priors,
+        steps=steps,
     )

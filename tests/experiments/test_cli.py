@@ -126,7 +126,11 @@ def test_resume_takes_the_run_configuration_and_refuses_a_changed_key(tmp_path):
 
 
 @pytest.mark.parametrize(
-    "model", [["model=matern"], ["model=deep_kernel", "model_options.feature_dim=2", "model_options.hidden=[8]"]]
+    "model",
+    [
+        ["model=matern"],
+        ["model=deep_kernel", "model_options.feature_dim=2", "model_options.hidden=[8]", "model_options.steps=60"],
+    ],
 )
 def test_a_sigkilled_run_with_its_own_model_resumes_to_the_uninterrupted_result(tmp_path, model):
     """Killed (SIGKILL) after its second checkpoint, resumed from the command line: identical history."""

@@ -60,3 +60,20 @@ def test_refit_keeps_the_network(generator):
     assert isinstance(bigger, DeepKernelRewardGP)
     assert bigger.outcomes.shape == (40, 40)
     assert bigger.feature_extractor is not model.feature_extractor
+
+
+def test_the_fit_budget_is_a_model_option_kept_by_name_and_refit(generator):
+    """``steps`` (``model_options.steps=`` on the command line) is the budget of every fit: a model
+    with no steps is its initial state, and the budget survives ``new_like`` and the spec."""
+    from rewardgp.models import build_model
+
+    x, y = trajectory_data(20, generator)
+    model = build_model("deep_kernel", x, y, hidden=[4], steps=0)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    model.fit()
+    assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())  # zero steps: untouched
+    assert model.spec.kwargs["steps"] == 0 and model.new_like(x, y).fit_steps == 0
+    trained = build_model("deep_kernel", x, y, hidden=[4], steps=3).fit()
+    assert any(not torch.equal(before[k], v) for k, v in trained.state_dict().items())
+    with pytest.raises(ValueError, match="steps must be an integer >= 0; got -1"):
+        build_model("deep_kernel", x, y, steps=-1)
