@@ -63,7 +63,8 @@ CANDIDATE_CHOICES = ("all", "current")
 FEEDBACKS = ("ratings", "comparisons", "mixed")
 #: How ratings are read: ``gaussian`` (exact values, the papers'), ``bounded`` (clipped and
 #: rounded on the rater's scale, :class:`~rewardgp.models.feedback_gp.BoundedRatings`), ``auto``
-#: (bounded where the rater's scale is known).
+#: (the default: bounded where the rater's scale is known and the run can learn a FeedbackGP,
+#: :func:`resolve_likelihood`).
 LIKELIHOODS = ("auto", "gaussian", "bounded")
 #: The acquisition's best candidates that the pair selection pairs with each other and the incumbent.
 PAIR_POOL = 5
@@ -105,10 +106,14 @@ class ActiveConfig:
             (which of two rollouts is better) or ``mixed`` (per question, the kind of higher
             expected information per unit of effort). The initial questions of ``comparisons``
             compare random rollouts of the first iteration.
-        likelihood: How ratings are read: ``gaussian`` (as exact values, the papers' model
-            :class:`~rewardgp.models.RewardGP`; the default, which ``benchmarks/feedback_kinds.py``
-            kept: see the README), ``bounded`` (clipped at and rounded to the rater's scale) or
-            ``auto`` (bounded where the rater's scale is known: ``rater_scale``, a person).
+        likelihood: How ratings are read: ``auto`` (the default: bounded where the rater's scale
+            is known, ``rater_scale`` or a person, and Gaussian elsewhere, so without a scale the
+            papers' loop is unchanged; ``benchmarks/feedback_kinds.py`` measured it, see the
+            README; Gaussian too where the run needs a RewardGP: ``acquisition=epd``, a model or
+            ``model_factory`` of your own, a RewardGP to start from), ``gaussian`` (as exact
+            values, the papers' model :class:`~rewardgp.models.RewardGP`) or ``bounded`` (clipped
+            at and rounded to the rater's scale). A resumed run reads ratings as its checkpoint
+            did (one written with ``gaussian``, the default before ``auto``, stays Gaussian).
             Anything but ratings read as Gaussian learns a :class:`~rewardgp.models.feedback_gp.FeedbackGP`.
         rating_cost: A person's effort for one rating (any unit, > 0).
         comparison_cost: A person's effort for one comparison (same unit).
@@ -133,7 +138,7 @@ class ActiveConfig:
     refit_limit: int = 500
     eval_rollouts: int = 100
     feedback: str = "ratings"
-    likelihood: str = "gaussian"
+    likelihood: str = "auto"
     rating_cost: float = 1.0
     comparison_cost: float = 1.0
 
@@ -181,16 +186,28 @@ class ActiveConfig:
                 f"likelihood={self.likelihood!r} learns a FeedbackGP: pick another acquisition (ucb, ei, pi, hedge)"
             )
 
-    def uses_feedback_model(self, *, scale_known: bool = False) -> bool:
+    def uses_feedback_model(self, *, scale_known: bool = False, reward_gp: bool = False) -> bool:
         """Whether the reward model is a :class:`~rewardgp.models.feedback_gp.FeedbackGP` (anything
-        but ratings read as Gaussian), given whether the rater's scale is known."""
-        return self.feedback != "ratings" or resolve_likelihood(self.likelihood, scale_known=scale_known) == "bounded"
+        but ratings read as Gaussian), given whether the rater's scale is known and whether the
+        run's reward model is a RewardGP of the caller's (``reward_gp``: a model or model factory
+        of your own, a RewardGP to start from)."""
+        return self.feedback != "ratings" or self.resolved_likelihood(scale_known=scale_known, reward_gp=reward_gp) == (
+            "bounded"
+        )
+
+    def resolved_likelihood(self, *, scale_known: bool, reward_gp: bool = False) -> str:
+        """:func:`resolve_likelihood` of this configuration (``acquisition=epd`` in mode active needs Gaussian ratings)."""
+        gaussian_only = reward_gp or (self.acquisition == "epd" and self.mode == "active")
+        return resolve_likelihood(self.likelihood, scale_known=scale_known, gaussian_only=gaussian_only)
 
 
-def resolve_likelihood(likelihood: str, *, scale_known: bool) -> str:
-    """``gaussian`` or ``bounded``: ``auto`` is bounded exactly where the rater's scale is known."""
+def resolve_likelihood(likelihood: str, *, scale_known: bool, gaussian_only: bool = False) -> str:
+    """``gaussian`` or ``bounded``: ``auto`` is bounded where the rater's scale is known, unless
+    the run needs ratings read as Gaussian (``gaussian_only``: a RewardGP of the caller's, or
+    ``acquisition=epd``, which conditions a RewardGP on fantasy ratings); then Gaussian, as
+    everywhere without a scale. ``gaussian`` and ``bounded`` are what they say."""
     if likelihood == "auto":
-        return "bounded" if scale_known else "gaussian"
+        return "bounded" if scale_known and not gaussian_only else "gaussian"
     return likelihood
 
 
@@ -323,8 +340,9 @@ class ActiveRewardLearner:
         if reward_model is not None:
             _check_reward_model(reward_model, task)
         scale = rater_scale(rater) if config.mode != "oracle" else None
+        own_gp = model_factory is not None or isinstance(reward_model, RewardGP)
         #: How ratings are read, ``gaussian`` or ``bounded`` (``config.likelihood`` resolved).
-        self.likelihood = resolve_likelihood(config.likelihood, scale_known=scale is not None)
+        self.likelihood = config.resolved_likelihood(scale_known=scale is not None, reward_gp=own_gp)
         if self.likelihood == "bounded" and scale is None:
             raise ValueError(
                 "likelihood=bounded needs the rater's scale (rater_scale=[low,high], or a rater with a scale "
@@ -986,15 +1004,21 @@ class ActiveRewardLearner:
         """Restore a :meth:`state_dict`; the config must match."""
         saved, mine = dict(state["config"]), asdict(self.config)
         if "feedback" not in saved:  # written before feedback kinds: Gaussian ratings
-            if self.feedback_model:
+            if mine["feedback"] != "ratings" or mine["likelihood"] == "bounded":
                 raise ValueError(
                     "the checkpoint was written before feedback kinds and likelihoods, with ratings read as "
-                    "Gaussian; resume it with feedback=ratings likelihood=gaussian"
+                    "Gaussian; resume it with feedback=ratings likelihood=gaussian (or auto)"
                 )
-            saved.update({**_PRE_FEEDBACK, "likelihood": mine["likelihood"]})
+            saved.update({**_PRE_FEEDBACK, "likelihood": "gaussian"})
+        read = state.get("likelihood", "gaussian")
+        if mine["likelihood"] == "auto" and saved["likelihood"] in ("gaussian", "auto") and read == "gaussian":
+            # A run that read ratings as Gaussian (likelihood=gaussian, the default before auto, or
+            # auto without a scale) goes on doing so: auto is resolved when a run starts.
+            saved["likelihood"] = "auto"
+            self._read_ratings_as_gaussian()
         if saved != mine:
             raise ValueError("the checkpoint was written with another configuration; start a new run_dir")
-        if state.get("likelihood", "gaussian") != self.likelihood:
+        if read != self.likelihood:
             raise ValueError(
                 f"the checkpoint read ratings as {state.get('likelihood', 'gaussian')}; this learner reads them as "
                 f"{self.likelihood} (the rater's scale differs): resume with the same rater"
@@ -1012,6 +1036,9 @@ class ActiveRewardLearner:
         self.library = OutcomeLibrary.from_state_dict(state["library"])
         self.rollouts = None if state["rollouts"] is None else Rollouts.from_state_dict(state["rollouts"])
         self.comparisons = [Comparison.from_state_dict(c) for c in state.get("comparisons", [])]
+        if self.store is not None:  # before a model is built on them: a store of another run is named as such
+            self.store.verify_library(self.library, iteration=self.iteration)
+            self.store.verify_comparisons(self.comparisons, iteration=self.iteration)
         self.model = None
         self._model_points = torch.zeros(0, dtype=torch.long)
         if state["model"] is not None and self.feedback_model:
@@ -1032,10 +1059,15 @@ class ActiveRewardLearner:
         self.batches = [(LinearGaussianPolicy(*p), i) for p, i in state["batches"]]
         if state.get("rater") is not None and hasattr(self.rater, "load_state_dict"):
             self.rater.load_state_dict(state["rater"])
-        if self.store is not None:
-            self.store.verify_library(self.library, iteration=self.iteration)
         self.ratings = self._ratings_from_checkpoint(state["ratings"])
         self.question_kinds = list(state.get("question_kinds", ["rating"] * len(self.ratings)))
+
+    def _read_ratings_as_gaussian(self) -> None:
+        """Read ratings as exact values from now on (a resumed run whose checkpoint did)."""
+        self.likelihood, self.scale = "gaussian", None
+        self.feedback_model = self.config.mode != "oracle" and (
+            self.config.feedback != "ratings" or isinstance(self.reward_model, FeedbackGP)
+        )
 
     def _model_state(self) -> dict[str, Any]:
         """The reward model as a checkpoint keeps it (a FeedbackGP's with its posterior as computed)."""

@@ -156,7 +156,7 @@ def test_bad_feedback_settings_are_refused_before_anything_runs():
             task, ComparingRater(task), ActiveConfig(feedback="mixed"), model_factory=lambda o, r: RewardGP(o, r)
         )
     with pytest.raises(ValueError, match="acquisition=epd"):
-        ActiveRewardLearner(task, ScaledRater(task), ActiveConfig(acquisition="epd", likelihood="auto"))
+        ActiveRewardLearner(task, ScaledRater(task), ActiveConfig(acquisition="epd", likelihood="bounded"))
 
 
 def test_a_checkpoint_written_before_feedback_kinds_resumes_as_gaussian_ratings_only():

@@ -18,7 +18,7 @@ import hashlib
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +29,7 @@ from rewardgp._progress import progress as progress_bar
 from rewardgp.acquisition import AcquisitionFactory
 from rewardgp.active import MODES, ActiveConfig, ActiveRewardLearner, IterationStats, rater_scale
 from rewardgp.experiments.registry import RATERS, TASKS, make_rater, make_task
-from rewardgp.experiments.rundir import RunDirectory, RunDirectoryError, RunStopped, check_binding
+from rewardgp.experiments.rundir import RunDirectory, RunDirectoryError, RunStopped, check_binding, read_binding
 from rewardgp.logging import RunLogger, atomic_save, load_checkpoint, write_json
 from rewardgp.logging.embedding import log_reward_model
 from rewardgp.models import RewardGP
@@ -47,7 +47,9 @@ REWARD_MODEL = "reward_model.pt"
 #: What the reward model sees of a rollout (:attr:`ActiveExperiment.outcomes`).
 OUTCOMES = ("features", "raw")
 
-#: The feedback keys at their defaults (left out of a run directory's binding, as before they existed).
+#: The feedback keys at the values that reproduce a run from before they existed, left out of a run
+#: directory's binding as then (``likelihood=gaussian``: a binding without the key reads ratings as
+#: Gaussian; ``auto``, the default since, is bound).
 _FEEDBACK_DEFAULTS = {"feedback": "ratings", "likelihood": "gaussian", "rating_cost": 1.0, "comparison_cost": 1.0}
 
 UNBOUND_KEYS = frozenset(
@@ -170,17 +172,13 @@ class ActiveExperiment(ActiveConfig):
                 "likelihood=bounded needs the rater's scale: pass rater_scale=[low,high] (e.g. [0,10]), "
                 "or likelihood=gaussian"
             )
-        if self.uses_feedback_model(scale_known=self.scale_known) and (self.model != "gp" or self.model_options):
+        own_gp = self.model != "gp" or bool(self.model_options)  # likelihood=auto then reads ratings as Gaussian
+        if own_gp and self.uses_feedback_model(scale_known=self.scale_known, reward_gp=own_gp):
             raise ValueError(
                 f"model={self.model!r} with model_options={self.model_options} is a RewardGP of ratings read as "
                 f"Gaussian; feedback={self.feedback}, likelihood={self.likelihood} learns a FeedbackGP: "
                 "use model=gp without model_options (ard=true for one lengthscale per outcome), "
-                "or feedback=ratings likelihood=gaussian"
-            )
-        if self.uses_feedback_model(scale_known=self.scale_known) and self.acquisition == "epd":
-            raise ValueError(
-                "acquisition=epd conditions a RewardGP on fantasy ratings; with the rater's scale known "
-                "likelihood=auto reads ratings as bounded (a FeedbackGP): pass likelihood=gaussian or another acquisition"
+                "or feedback=ratings likelihood=gaussian (or auto)"
             )
         if self.run_dir is None:
             object.__setattr__(self, "run_dir", default_run_dir(self))
@@ -224,9 +222,11 @@ def default_run_dir(config: ActiveExperiment) -> str:
 
 
 def feedback_suffix(config: ActiveConfig) -> str:
-    """``""`` for ratings with the default likelihood, else ``_FEEDBACK`` and/or ``_LIKELIHOOD``."""
+    """``""`` for ratings with the likelihood ``auto`` (the default) or ``gaussian`` (which it is
+    without a scale; so a run started before ``auto`` was the default keeps its directory), else
+    ``_FEEDBACK`` and/or ``_bounded``."""
     parts = [config.feedback] if config.feedback != "ratings" else []
-    parts += [config.likelihood] if config.likelihood != "gaussian" else []
+    parts += [config.likelihood] if config.likelihood not in ("auto", "gaussian") else []
     return "".join(f"_{p}" for p in parts)
 
 
@@ -527,6 +527,7 @@ def run(
     torch.set_num_threads(config.threads)
     start = time.perf_counter()
     with RunDirectory(run_dir, resume=config.resume) as directory:
+        config = _as_bound_likelihood(config, read_binding(run_dir) if config.resume else None)
         settings = {k: getattr(config, k) for k in ("iterations", "oracle", "plot_every")}
         check_binding(directory, config.bound(), settings=settings)
         task = make_task(config) if task is None else task
@@ -536,11 +537,14 @@ def run(
         rater = make_rater(config, task) if own_rater else rater
         if reward_model is None and config.reward_model is not None:
             reward_model = load_reward_model(config.reward_model)
-        feedback_model = config.uses_feedback_model(scale_known=rater_scale(rater) is not None)
-        if feedback_model and (config.model != "gp" or config.model_options):
+        own_gp = config.model != "gp" or bool(config.model_options)
+        reward_gp = own_gp or model_factory is not None or isinstance(reward_model, RewardGP)
+        feedback_model = config.uses_feedback_model(scale_known=rater_scale(rater) is not None, reward_gp=reward_gp)
+        if feedback_model and own_gp:
             raise ValueError(
-                f"model={config.model!r} is a RewardGP of ratings read as Gaussian; the rater's scale is known, so "
-                "likelihood=auto reads ratings as bounded with a FeedbackGP: pass likelihood=gaussian, or model=gp"
+                f"model={config.model!r} is a RewardGP of ratings read as Gaussian; feedback={config.feedback}, "
+                f"likelihood={config.likelihood} learns a FeedbackGP: pass feedback=ratings likelihood=gaussian, "
+                "or model=gp"
             )
         if model_factory is None and reward_model is None and not feedback_model:
             model_factory = model_factory_of(config)
@@ -617,6 +621,14 @@ def run(
     return ActiveResult(
         summary=summary, history=history, oracle_history=oracle_history, learner=learner, run_dir=run_dir
     )
+
+
+def _as_bound_likelihood(config: ActiveExperiment, binding: dict[str, Any] | None) -> ActiveExperiment:
+    """``config`` resuming a run bound without ``likelihood`` (started with ``gaussian``, the default
+    before ``auto``): with ``likelihood=auto`` it goes on reading ratings as Gaussian, as it started."""
+    if binding is None or "likelihood" in binding or config.likelihood != "auto":
+        return config
+    return replace(config, likelihood="gaussian")
 
 
 def _stoppable(work: Callable[[], Any], run_dir: Path) -> Any:

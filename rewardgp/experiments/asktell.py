@@ -130,7 +130,10 @@ class AskTellConfig:
             :meth:`AskTellSession.ask` is given none; ``None``: every ask gives its contexts.
         context_high: The box's upper corner, ``c`` numbers.
         outcome_names: ``d`` names of the outcome features (shown to the person), or ``None``.
-        scale: ``[low, high]`` every answer must lie on, or ``None`` for any finite number.
+        scale: ``[low, high]`` every answer must lie on, or ``None`` for any finite number. With
+            ``loop.likelihood`` ``auto`` (the default) or ``bounded`` the learner reads ratings
+            as clipped to it (a rating at ``low`` says "at most this"; see
+            :class:`~rewardgp.active.ActiveConfig`).
         seed: Seeds the learner (the same seed, outcomes and answers give the same policy).
         iterations: Planned policy updates: :meth:`AskTellSession.ask` refuses a batch beyond
             them (a session may be reopened with more). Not bound: it may grow.
@@ -356,9 +359,16 @@ class _Waiting(Exception):
 
 
 class _Unanswered:
-    """The learner's rater inside a session: every question it is asked is still open."""
+    """The learner's rater inside a session: every question it is asked is still open.
+
+    Its ``scale`` is the session's (``None`` or ``(low, high)``): the scale the learner's
+    likelihood reads ratings on (:func:`rewardgp.active.rater_scale`).
+    """
 
     name = "client"
+
+    def __init__(self, scale: Sequence[float] | None = None) -> None:
+        self.scale = None if scale is None else (float(scale[0]), float(scale[1]))
 
     def rate(self, rollouts: Rollouts) -> Tensor:
         raise _Waiting
@@ -591,7 +601,7 @@ class AskTellSession:
             self._open_store()
             self.task = RemoteTask(config)
             self.learner = ActiveRewardLearner(
-                self.task, _Unanswered(), config.loop, seed=config.seed, store=self.store
+                self.task, _Unanswered(config.scale), config.loop, seed=config.seed, store=self.store
             )
             if state is None:
                 if not self.store.is_empty():
@@ -671,7 +681,7 @@ class AskTellSession:
 
     def _restore(self) -> ActiveRewardLearner:
         """The learner as it stood after the last update (its rater: nobody answers)."""
-        self.learner.rater = _Unanswered()
+        self.learner.rater = _Unanswered(self.config.scale)
         self.learner.load_state_dict(copy.deepcopy(self._state["learner"]))
         return self.learner
 

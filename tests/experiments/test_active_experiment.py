@@ -262,7 +262,7 @@ def test_tensorboard_shows_each_question_s_kind_and_the_effort(tmp_path):
     [
         ({"likelihood": "bounded"}, "likelihood=bounded needs the rater's scale"),
         ({"feedback": "mixed", "model": "matern"}, "learns a FeedbackGP"),
-        ({"rater_scale": [0.0, 10.0], "likelihood": "auto", "acquisition": "epd"}, "acquisition=epd"),
+        ({"rater_scale": [0.0, 10.0], "likelihood": "bounded", "acquisition": "epd"}, "acquisition=epd"),
         ({"feedback": "comparisons", "rating_cost": -1.0}, "rating_cost must be a finite number > 0"),
     ],
 )
@@ -274,10 +274,11 @@ def test_bad_feedback_keys_are_refused_naming_them(tmp_path, change, message):
 def test_feedback_keys_at_their_defaults_leave_the_binding_and_run_directory_as_before(tmp_path):
     from rewardgp.experiments.active import default_run_dir
 
-    plain = replace(BASE, run_dir=None)
+    plain = replace(BASE, run_dir=None, likelihood="gaussian")  # a run from before the keys: bound as then
     assert not {"feedback", "likelihood", "rating_cost", "comparison_cost"} & set(plain.bound())
     assert replace(BASE, feedback="mixed").bound()["feedback"] == "mixed"
-    assert default_run_dir(plain).endswith("_s7")
+    assert replace(BASE, run_dir=None).bound()["likelihood"] == "auto"  # the default since, bound
+    assert default_run_dir(plain).endswith("_s7") and default_run_dir(replace(BASE, run_dir=None)).endswith("_s7")
     assert default_run_dir(
         replace(BASE, feedback="comparisons", likelihood="bounded", rater_scale=[0.0, 1.0])
     ).endswith("_s7_comparisons_bounded")
