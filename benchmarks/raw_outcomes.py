@@ -54,6 +54,13 @@ MODELS = {
     "gp_raw": ("GP on raw outcomes", "raw", "gp", {}),
     "deep_raw": ("deep kernel on raw, ratings only", "raw", "deep_sequence", {}),
     "deep_pretrained": ("deep kernel on raw + unrated library", "raw", "deep_sequence_pretrained", {}),
+    "deep_gp_sum": ("deep kernel + raw GP kernel, ratings only", "raw", "deep_sequence", {"distance": "gp_sum"}),
+    "deep_pretrained_gp_sum": (
+        "deep kernel + raw GP kernel, unrated library",
+        "raw",
+        "deep_sequence_pretrained",
+        {"distance": "gp_sum"},
+    ),
 }
 
 
@@ -207,9 +214,10 @@ def _run_all(jobs: list[dict[str, Any]], workers: int) -> list[dict[str, Any]]:
 def loop_rows(args) -> list[dict[str, Any]]:
     base = ActiveConfig()
     jobs = []
+    keys = [k for k in MODELS if not args.keys or k in args.keys]
     for seed in args.seeds:  # interleaved: every model of a seed side by side
-        for task in TASKS:
-            for key in ("oracle", *MODELS):
+        for task in args.loop_tasks:
+            for key in ("oracle", *keys):
                 jobs.append({"task": task, "key": key, "seed": seed, "iterations": ITERATIONS[task], "config": base})
     return _run_all(jobs, args.workers)
 
@@ -222,6 +230,8 @@ def loop_table(rows: list[dict[str, Any]]) -> tuple[str, dict[str, Any]]:
     lines, payload = [], {}
     for task in TASKS:
         mine = [r for r in rows if r["task"] == task]
+        if not mine:
+            continue
         oracle = {r["seed"]: r for r in mine if r["key"] == "oracle"}
         o_mean, o_se = mean_se([r["final"] for r in oracle.values()])
         init = statistics.fmean(r["initial"] for r in mine)
@@ -493,6 +503,9 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS))
     parser.add_argument("--tasks", nargs="+", default=list(TASKS), help="the offline section's tasks")
+    parser.add_argument("--loop-tasks", nargs="+", default=list(TASKS), help="the loop section's tasks")
+    parser.add_argument("--keys", nargs="+", default=[], help="the loop's rows to run (default all of MODELS)")
+    parser.add_argument("--dev", action="store_true", help="loop: print the table only (development seeds)")
     parser.add_argument("--offline-logs", nargs="+", default=[], help="only redraw the offline table from these logs")
     args = parser.parse_args()
     set_threads(1)
@@ -519,6 +532,9 @@ def main() -> None:
     if "offline" in sections:
         write({"offline": section_offline(args)})
     payload = None
+    if "loop" in sections and args.dev:  # development seeds: the table printed, the results untouched
+        print(loop_table(loop_rows(args))[0])
+        return
     if "loop" in sections:
         text, payload = loop_table(loop_rows(args))
         write({"loop": (text, {t: {k: {**v, "runs": None} for k, v in p["rows"].items()} for t, p in payload.items()})})

@@ -31,6 +31,7 @@ from typing import Any
 import torch
 from gpytorch.distributions import MultivariateNormal
 from gpytorch.mlls import ExactMarginalLogLikelihood
+from linear_operator.operators import DenseLinearOperator
 from torch import Tensor, nn
 
 from rewardgp.models.deep_kernel import DeepKernelRewardGP
@@ -39,7 +40,11 @@ from rewardgp.models.registry import MODELS, ModelSpec
 from rewardgp.tasks.raw import RAW_SAMPLES
 
 #: Extractor architectures over a recording (``architecture=``).
-ARCHITECTURES = ("conv", "mlp")
+ARCHITECTURES = ("conv", "mlp", "linear")
+
+#: How the kernel sees the raw recording besides the learned features (``distance=``): not at
+#: all, a fixed-scale SE on it added to the deep kernel, or multiplying it (:class:`RawDistance`).
+DISTANCES = ("none", "sum", "product", "gp_sum")
 
 
 class ChannelStandardize(nn.Module):
@@ -122,6 +127,8 @@ class SequenceExtractor(nn.Module):
                 nn.Flatten(),
                 nn.Linear(hidden * length, feature_dim, **kw),
             )
+        elif architecture == "linear":
+            self.body = nn.Sequential(nn.Flatten(), nn.Linear(samples * channels, feature_dim, **kw))
         else:
             self.body = nn.Sequential(
                 nn.Flatten(),
@@ -220,6 +227,94 @@ class SequenceAutoencoder(nn.Module):
         return curve
 
 
+class RawDistance(nn.Module):
+    """A squared-exponential kernel on the raw recording beside the deep kernel (``distance=``).
+
+    The deep kernel maps a recording to a few features, so two very different recordings can
+    share them, and its variance need not grow away from the ratings (feature collapse, van
+    Amersfoort et al. 2021). A kernel on the recording itself is distance-aware by
+    construction, as long as its scale is not the marginal likelihood's to stretch until every
+    outcome looks alike:
+
+    - ``product``: ``k = k_deep(g(o), g(o')) * k_raw(o, o')`` with
+      ``k_raw = exp(-|u - u'|^2 / (2 l^2))``, ``u`` the recording standardised per channel and
+      flattened, ``l = scale * median |u_i - u_j|`` over the training pairs (fixed); the
+      posterior variance far from every rated outcome (``k_raw -> 0``) returns to the prior's.
+    - ``sum``: ``k = k_deep + s_raw * k_raw`` (same ``k_raw``), ``s_raw`` trained (additive
+      kernels, Duvenaud et al. 2011).
+    - ``gp_sum``: ``k = k_deep + k_gp`` with ``k_gp`` the plain reward GP's kernel on the raw
+      recording (an isotropic SE on the min-max normalised inputs, Daniel et al. 2014 eq. 2),
+      its outputscale and lengthscale fitted first by that GP's own marginal likelihood and
+      then held fixed while the deep kernel trains: the model is the plain raw GP plus what
+      the learned features explain beyond it, and its variance is at least the raw GP's
+      wherever the deep kernel's is small.
+
+    Args:
+        kind: ``product``, ``sum`` or ``gp_sum``.
+        scale: ``l`` in units of the median pairwise distance (``product``, ``sum``).
+    """
+
+    def __init__(self, kind: str, *, scale: float, dtype: torch.dtype, device: Any = None) -> None:
+        super().__init__()
+        if kind not in DISTANCES[1:]:
+            raise ValueError(f"distance must be one of {DISTANCES}; got {kind!r}")
+        if not scale > 0:
+            raise ValueError(f"distance_scale must be > 0; got {scale!r}")
+        self.kind, self.scale = kind, float(scale)
+        like = {"dtype": dtype, "device": device}
+        # the scale of k_raw: set from the training outcomes (product, sum) or by the raw GP's fit (gp_sum)
+        self.register_buffer("lengthscale", torch.ones((), **like), persistent=kind == "gp_sum")
+        self.register_buffer("fixed_outputscale", torch.ones((), **like), persistent=kind == "gp_sum")
+        self.register_buffer("low", torch.zeros(1, **like), persistent=False)
+        self.register_buffer("range", torch.ones(1, **like), persistent=False)
+        if kind == "sum":  # softplus^-1 of 0.1: the raw term starts small beside the deep one
+            self.raw_outputscale = nn.Parameter(torch.tensor(math.log(math.expm1(0.1)), **like))
+
+    def set_from(self, standardized: Tensor) -> None:
+        """The input scaling from the training outcomes' standardised recordings ``n x d``."""
+        u = standardized.detach()
+        low, high = u.min(dim=0).values, u.max(dim=0).values
+        spread = high - low
+        self.low, self.range = low, torch.where(spread > 1e-9, spread, torch.ones_like(spread))
+        if self.kind == "gp_sum":
+            return
+        if u.shape[0] < 2:
+            self.lengthscale.fill_(self.scale * math.sqrt(u.shape[-1]))
+            return
+        pairs = torch.pdist(u)
+        median = float(pairs.median())
+        self.lengthscale.fill_(self.scale * (median if median > 0 else math.sqrt(u.shape[-1])))
+
+    def fit_scale(self, outcomes: Tensor, ratings: Tensor) -> None:
+        """``gp_sum``: the plain reward GP's (isotropic SE, its priors) hyperparameters on
+        ``(outcomes, ratings)``, fitted by its marginal likelihood (BoTorch), held as ``k_gp``'s."""
+        from rewardgp.models.gp import RewardGP  # not at the top: gp imports the registry
+
+        gp = RewardGP(outcomes.detach(), ratings.detach()).fit()
+        kernel = gp.covar_module
+        self.lengthscale.fill_(float(kernel.base_kernel.lengthscale.detach().reshape(())))
+        self.fixed_outputscale.fill_(float(kernel.outputscale.detach().reshape(())))
+
+    def outputscale(self) -> Tensor:
+        """``s_raw`` (a scalar): trained (``sum``), fitted by the raw GP (``gp_sum``) or 1."""
+        if self.kind == "sum":
+            return nn.functional.softplus(self.raw_outputscale)
+        return self.fixed_outputscale
+
+    def matrix(self, u1: Tensor, u2: Tensor) -> Tensor:
+        """``k_raw`` of standardised recordings ``... x n x d`` and ``... x m x d``: ``... x n x m``."""
+        if self.kind == "gp_sum":  # the raw GP's inputs: min-max normalised over the training outcomes
+            u1, u2 = (u1 - self.low) / self.range, (u2 - self.low) / self.range
+        u1, u2 = u1 / self.lengthscale, u2 / self.lengthscale
+        sq = u1.pow(2).sum(-1, keepdim=True) - 2 * u1 @ u2.transpose(-1, -2) + u2.pow(2).sum(-1).unsqueeze(-2)
+        return torch.exp(-0.5 * sq.clamp_min(0))
+
+    def combine(self, deep: Tensor, u1: Tensor, u2: Tensor) -> Tensor:
+        """The kernel matrix ``... x n x m`` from the deep kernel's ``deep`` (dense)."""
+        raw = self.matrix(u1, u2)
+        return deep * raw if self.kind == "product" else deep + self.outputscale() * raw
+
+
 def _split_shape(d: int, samples: int) -> int:
     if not isinstance(samples, int) or samples < 1 or d % samples:
         raise ValueError(f"samples must divide the outcome dimension {d} (L samples of k channels); got {samples!r}")
@@ -256,6 +351,8 @@ class SequenceDeepKernelRewardGP(DeepKernelRewardGP):
         check_every: int = 20,
         noise_lower: float = 1e-4,
         priors: bool = True,
+        distance: str = "none",
+        distance_scale: float = 1.0,
     ) -> None:
         """A deep-kernel reward GP on raw ``(outcomes, ratings)``, unfitted (call :meth:`fit`).
 
@@ -275,8 +372,13 @@ class SequenceDeepKernelRewardGP(DeepKernelRewardGP):
             check_every: Steps between leave-one-out checkpoints; ``0`` keeps the last step.
             noise_lower: Lower bound of the standardised noise variance.
             priors: The log-normal prior on the noise (see :class:`~rewardgp.models.RewardGP`).
+            distance: ``none``, or how a fixed-scale SE on the standardised recording joins the
+                deep kernel, ``sum`` or ``product`` (:class:`RawDistance`).
+            distance_scale: Its lengthscale over the training outcomes' median pairwise distance.
         """
         outcomes = torch.as_tensor(outcomes)
+        if distance not in DISTANCES:
+            raise ValueError(f"distance must be one of {DISTANCES}; got {distance!r}")
         if outcomes.dim() != 2:
             raise ValueError(f"outcomes must have 2 dimensions; got shape {tuple(outcomes.shape)}")
         channels = _split_shape(outcomes.shape[-1], samples)
@@ -309,6 +411,13 @@ class SequenceDeepKernelRewardGP(DeepKernelRewardGP):
             priors=priors,
         )
         self._generator = generator
+        #: The SE on the raw recording beside the deep kernel (``None`` with ``distance="none"``).
+        self.raw_distance: RawDistance | None = None
+        if distance != "none":
+            self.raw_distance = RawDistance(
+                distance, scale=distance_scale, dtype=outcomes.dtype, device=outcomes.device
+            )
+            self.raw_distance.set_from(self._standardized(outcomes))
         self.fit_steps, self.refit_steps, self.lr = steps, refit_steps, lr
         self.weight_decay, self.check_every = weight_decay, check_every
         #: The last fit's curve: ``{"step", "mll", "loo"}`` at each checkpoint (``mll`` per datum).
@@ -328,6 +437,7 @@ class SequenceDeepKernelRewardGP(DeepKernelRewardGP):
                 "check_every": check_every,
                 "noise_lower": float(noise_lower),
                 "priors": bool(priors),
+                **({"distance": distance, "distance_scale": float(distance_scale)} if distance != "none" else {}),
                 **self._extra_spec(),
             },
         )
@@ -343,9 +453,28 @@ class SequenceDeepKernelRewardGP(DeepKernelRewardGP):
     def hyperparameters(self) -> Any:
         raise TypeError("a deep kernel's lengthscales live in its feature space; see noise_std")
 
-    def forward(self, x: Tensor) -> MultivariateNormal:
+    def _standardized(self, x: Tensor) -> Tensor:
+        """The recordings ``... x (L * k)`` standardised per channel (the extractor's statistics)."""
+        return self.feature_extractor.standardize(x).flatten(-2)
+
+    def kernel_matrix(self, x: Tensor) -> tuple[Tensor, Any]:
+        """The features ``... x n x p`` of recordings ``x`` (``... x n x d``) and their prior covariance."""
         z = self.feature_extractor(x)
-        return MultivariateNormal(self.mean_module(z), self.covar_module(z))
+        covar = self.covar_module(z)
+        if self.raw_distance is not None:
+            u = self._standardized(x)
+            covar = DenseLinearOperator(self.raw_distance.combine(covar.to_dense(), u, u))
+        return z, covar
+
+    def forward(self, x: Tensor) -> MultivariateNormal:
+        z, covar = self.kernel_matrix(x)
+        return MultivariateNormal(self.mean_module(z), covar)
+
+    def new_like(self, outcomes: Tensor, ratings: Tensor) -> SequenceDeepKernelRewardGP:
+        new = super().new_like(outcomes, ratings)
+        if self.raw_distance is not None:  # its trained scale (the lengthscale is the new data's)
+            new.raw_distance.load_state_dict(self.raw_distance.state_dict())
+        return new
 
     def embed(self, outcomes: Tensor) -> Tensor:
         """The learned features ``g(o)``, ``m x p``, of outcomes ``m x d`` (no gradient)."""
@@ -371,11 +500,10 @@ class SequenceDeepKernelRewardGP(DeepKernelRewardGP):
         matrix plus noise (Rasmussen & Williams 2006, eq. 5.10-5.12); differentiable.
         """
         (x,) = self.train_inputs
-        z = self.feature_extractor(x)
+        z, covar = self.kernel_matrix(x)
         y = self.train_targets - self.mean_module(z)
-        K = self.covar_module(z).to_dense() + self.likelihood.noise.reshape(()) * torch.eye(
-            y.shape[-1], dtype=y.dtype, device=y.device
-        )
+        K = torch.as_tensor(covar.to_dense() if hasattr(covar, "to_dense") else covar)
+        K = K + self.likelihood.noise.reshape(()) * torch.eye(y.shape[-1], dtype=y.dtype, device=y.device)
         inverse = torch.cholesky_inverse(torch.linalg.cholesky(K))
         precision = inverse.diagonal()
         residual = (inverse @ y) / precision
@@ -395,6 +523,10 @@ class SequenceDeepKernelRewardGP(DeepKernelRewardGP):
         steps = self.fit_steps if steps is None else steps
         if not isinstance(steps, int) or steps < 0:
             raise ValueError(f"steps must be an integer >= 0; got {steps!r}")
+        if self.raw_distance is not None:  # in the extractor's standardisation, which pretraining may reset
+            self.raw_distance.set_from(self._standardized(self.train_inputs[0]))
+            if self.raw_distance.kind == "gp_sum":
+                self.raw_distance.fit_scale(self.outcomes, self.ratings)
         mll = ExactMarginalLogLikelihood(self.likelihood, self)
         mll.train()
         network, rest = self._trained_parameters()
@@ -594,8 +726,10 @@ def pretrained_sequence_reward_gp(outcomes: Tensor, ratings: Tensor, **kwargs: A
 
 __all__ = [
     "ARCHITECTURES",
+    "DISTANCES",
     "ChannelStandardize",
     "PretrainedSequenceRewardGP",
+    "RawDistance",
     "SequenceAutoencoder",
     "SequenceDeepKernelRewardGP",
     "SequenceExtractor",
