@@ -110,7 +110,7 @@ class ActiveConfig:
             is known, ``rater_scale`` or a person, and Gaussian elsewhere, so without a scale the
             papers' loop is unchanged; ``benchmarks/feedback_kinds.py`` measured it, see the
             README; Gaussian too where the run needs a RewardGP: ``acquisition=epd``, a model or
-            ``model_factory`` of your own, a RewardGP to start from), ``gaussian`` (as exact
+            ``model_factory`` of your own, a RewardGP to start from, mode ``all``), ``gaussian`` (as exact
             values, the papers' model :class:`~rewardgp.models.RewardGP`) or ``bounded`` (clipped
             at and rounded to the rater's scale). A resumed run reads ratings as its checkpoint
             did (one written with ``gaussian``, the default before ``auto``, stays Gaussian).
@@ -196,8 +196,10 @@ class ActiveConfig:
         )
 
     def resolved_likelihood(self, *, scale_known: bool, reward_gp: bool = False) -> str:
-        """:func:`resolve_likelihood` of this configuration (``acquisition=epd`` in mode active needs Gaussian ratings)."""
-        gaussian_only = reward_gp or (self.acquisition == "epd" and self.mode == "active")
+        """:func:`resolve_likelihood` of this configuration. ``acquisition=epd`` (in mode active) needs
+        Gaussian ratings, and so does mode ``all`` under ``auto``: the baseline rates every rollout,
+        thousands, which a RewardGP takes by rank updates and a FeedbackGP by a new Laplace solve."""
+        gaussian_only = reward_gp or self.mode == "all" or (self.acquisition == "epd" and self.mode == "active")
         return resolve_likelihood(self.likelihood, scale_known=scale_known, gaussian_only=gaussian_only)
 
 

@@ -7,6 +7,7 @@
     python -m trainers.active_reward rater=web iterations=20     # rate it yourself in a browser
     python -m trainers.active_reward task=mypkg.tasks:PointTask  # your own task (or rater=, model=, acquisition=)
     python -m trainers.active_reward feedback=mixed              # ask comparisons too, as each is worth its effort
+    python -m trainers.active_reward task=grasp rater_scale=[0,10]  # ratings on a scale, read as bounded (likelihood=auto)
     python -m trainers.active_reward --help                      # every key, its meaning and allowed values
 
 The configuration is the library's :class:`rewardgp.experiments.active.ActiveExperiment`

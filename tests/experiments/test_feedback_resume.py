@@ -42,6 +42,7 @@ def test_auto_is_the_default_and_reads_ratings_as_bounded_only_where_it_can():
     assert (epd.likelihood, epd.feedback_model) == ("gaussian", False)
     own = ActiveRewardLearner(task, ScaledRater(task), ActiveConfig(**SMALL), model_factory=RewardGP)
     assert own.likelihood == "gaussian"
+    assert ActiveRewardLearner(task, ScaledRater(task), ActiveConfig(**SMALL, mode="all")).likelihood == "gaussian"
     with pytest.raises(ValueError, match="acquisition=epd"):
         ActiveConfig(acquisition="epd", likelihood="bounded")
     experiment = ActiveExperiment(task="_toy:ToyTask", rater_scale=[-3.0, 0.0], acquisition="epd", run_dir="x")
