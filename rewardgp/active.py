@@ -45,9 +45,10 @@ from rewardgp.acquisition.pairs import (
     rating_information,
     select_pair,
 )
+from rewardgp.acquisition.selection import PolicyUpdate
 from rewardgp.models import RewardGP
 from rewardgp.models.feedback_gp import BoundedRatings, Comparisons, FeedbackGP, Ratings
-from rewardgp.policy import EpisodicREPS, LinearGaussianPolicy, mixture_log_importance, reps_weights_batch
+from rewardgp.policy import EpisodicREPS, LinearGaussianPolicy, mixture_log_importance, reps_weights, reps_weights_batch
 from rewardgp.raters import asker
 from rewardgp.raters.feedback import ABOUT_EQUAL, COMPARISON_ANSWERS, SECOND_BETTER, Comparison, Rating
 from rewardgp.raters.store import RatingStore
@@ -66,6 +67,9 @@ FEEDBACKS = ("ratings", "comparisons", "mixed")
 #: (the default: bounded where the rater's scale is known and the run can learn a FeedbackGP,
 #: :func:`resolve_likelihood`).
 LIKELIHOODS = ("auto", "gaussian", "bounded")
+#: What the lambda rule measures an uncertainty against: ``noise`` (the papers': the rater's noise)
+#: or ``update`` (also the policy update's temperature, :class:`~rewardgp.acquisition.selection.PolicyUpdate`).
+LAMBDA_RULES = ("noise", "update")
 #: The acquisition's best candidates that the pair selection pairs with each other and the incumbent.
 PAIR_POOL = 5
 #: Keys a checkpoint written before feedback kinds lacks, with the values that reproduce it.
@@ -117,6 +121,12 @@ class ActiveConfig:
             Anything but ratings read as Gaussian learns a :class:`~rewardgp.models.feedback_gp.FeedbackGP`.
         rating_cost: A person's effort for one rating (any unit, > 0).
         comparison_cost: A person's effort for one comparison (same unit).
+        lambda_rule: ``noise`` (the papers' rule: ask while sigma(o+)/sigma_n > lambda; the
+            default) or ``update``: ask only while also the policy update could resolve the
+            answer, ``sigma_w(o+) / max(sigma_n, eta) > lambda``, with ``sigma_w`` the posterior
+            sd of f(o+) minus the REPS-weighted mean reward of the samples the update weighs and
+            eta REPS's temperature (comparisons: ``sd(d) / max(s, eta) > lambda``);
+            :mod:`rewardgp.acquisition.selection`, measured in ``benchmarks/feedback_kinds.py``.
     """
 
     mode: str = "active"
@@ -141,6 +151,7 @@ class ActiveConfig:
     likelihood: str = "auto"
     rating_cost: float = 1.0
     comparison_cost: float = 1.0
+    lambda_rule: str = "noise"
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -167,6 +178,8 @@ class ActiveConfig:
             raise ValueError(f"feedback must be one of {FEEDBACKS}; got {self.feedback!r}")
         if self.likelihood not in LIKELIHOODS:
             raise ValueError(f"likelihood must be one of {LIKELIHOODS}; got {self.likelihood!r}")
+        if self.lambda_rule not in LAMBDA_RULES:
+            raise ValueError(f"lambda_rule must be one of {LAMBDA_RULES}; got {self.lambda_rule!r}")
         for name in ("rating_cost", "comparison_cost"):
             value = getattr(self, name)
             if (
@@ -747,7 +760,7 @@ class ActiveRewardLearner:
             candidates = self._candidates()
             acquisition = self._acquisition(candidates, weights_fn)
             if cfg.feedback != "ratings":
-                choice, reason_now = self._choose(acquisition, candidates)
+                choice, reason_now = self._choose(acquisition, candidates, update=self._policy_update())
                 if choice is None:
                     reason = reason_now
                     break
@@ -770,6 +783,7 @@ class ActiveRewardLearner:
                 candidates=candidates,
                 top_k=cfg.top_k,
                 scale=self.scale,
+                update=self._policy_update(),
             )
             if selection.nominee is None:
                 reason = selection.reason
@@ -781,7 +795,22 @@ class ActiveRewardLearner:
                 self.acquisition.update(self.model)
         return asked, new, reason
 
-    def _choose(self, acquisition: AcquisitionFunction, candidates: Tensor) -> tuple[Nominee | PairNominee | None, str]:
+    def _policy_update(self) -> PolicyUpdate | None:
+        """With ``lambda_rule="update"``: the samples the next policy update weighs, their REPS
+        weights and temperature under the model's mean as it stands; else ``None``."""
+        if self.config.lambda_rule != "update":
+            return None
+        weigh = self._batch_indices()
+        rewards = self.model.predict(self.library.outcomes[weigh])[0]
+        features = self._features_and_parameters(weigh)[0]
+        solved = reps_weights(
+            rewards, features, epsilon=self.config.epsilon, log_importance=self._log_importance(weigh)
+        )
+        return PolicyUpdate(self.library.outcomes[weigh], solved.weights, max(solved.eta, 1e-12))
+
+    def _choose(
+        self, acquisition: AcquisitionFunction, candidates: Tensor, *, update: PolicyUpdate | None = None
+    ) -> tuple[Nominee | PairNominee | None, str]:
         """The next question of ``feedback=comparisons|mixed``, or ``None`` and why none.
 
         The rating nominee is :func:`~rewardgp.acquisition.select_query`'s; the pair is
@@ -801,6 +830,7 @@ class ActiveRewardLearner:
                 candidates=candidates,
                 top_k=cfg.top_k,
                 scale=self.scale,
+                update=update,
             )
             rating = selection.nominee
             reasons.append(selection.reason)
@@ -820,6 +850,7 @@ class ActiveRewardLearner:
             noise_std=float(model.comparison_noise),
             threshold=cfg.threshold,
             asked=self._compared(),
+            temperature=None if update is None else update.temperature,
         )
         pair = selection.nominee
         reasons.append(selection.reason)
@@ -1012,6 +1043,7 @@ class ActiveRewardLearner:
                     "Gaussian; resume it with feedback=ratings likelihood=gaussian (or auto)"
                 )
             saved.update({**_PRE_FEEDBACK, "likelihood": "gaussian"})
+        saved.setdefault("lambda_rule", "noise")  # written before the key: the papers' rule
         read = state.get("likelihood", "gaussian")
         if mine["likelihood"] == "auto" and saved["likelihood"] in ("gaussian", "auto") and read == "gaussian":
             # A run that read ratings as Gaussian (likelihood=gaussian, the default before auto, or

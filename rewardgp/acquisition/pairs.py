@@ -16,6 +16,9 @@ The pair to compare is the one of highest expected utility of the best option (E
 among the pairs of a small pool: the acquisition function's best candidates and the incumbent.
 The lambda rule carries over to pairs: a pair is asked about only while ``sd(d) / s > lambda``
 (a rating's rule is ``sigma(o) / sigma_n > lambda``, :func:`~rewardgp.acquisition.select_query`).
+With the policy update's temperature ``eta`` (``lambda_rule="update"``) it is
+``sd(d) / max(s, eta) > lambda``: ``d / eta`` is the log of the ratio of the two samples' REPS
+weights, so a pair whose answer could move that ratio by less than ``exp(lambda)`` is not asked.
 """
 
 from __future__ import annotations
@@ -155,6 +158,8 @@ class PairNominee:
         mean: The posterior mean of ``d = f(first) - f(second)``.
         std: The posterior standard deviation of ``d``.
         noise_std: ``s``, the comparison noise on ``d``.
+        temperature: The policy update's ``eta`` when the lambda rule measures against it
+            (:func:`select_pair`'s ``temperature``), else ``None``.
     """
 
     first: int
@@ -165,11 +170,12 @@ class PairNominee:
     mean: float
     std: float
     noise_std: float
+    temperature: float | None = None
 
     @property
     def ratio(self) -> float:
-        """``sd(d) / s``, the quantity compared with lambda."""
-        return self.std / self.noise_std
+        """``sd(d) / s`` (with a temperature, ``sd(d) / max(s, eta)``), the quantity compared with lambda."""
+        return self.std / (self.noise_std if self.temperature is None else max(self.noise_std, self.temperature))
 
 
 @dataclass(frozen=True)
@@ -204,6 +210,7 @@ def select_pair(
     noise_std: float,
     threshold: float,
     asked: set[tuple[int, int]] | frozenset[tuple[int, int]] = frozenset(),
+    temperature: float | None = None,
 ) -> PairSelection:
     """The pair of ``pool`` to compare: the highest EUBO among the new pairs that pass the lambda rule.
 
@@ -215,9 +222,14 @@ def select_pair(
         noise_std: ``s``, the comparison noise on the difference.
         threshold: lambda: a pair is asked about only if ``sd(d) / s > lambda``.
         asked: Pairs of library indices ``(i, j)``, ``i < j``, compared before (not asked again).
+        temperature: The policy update's REPS temperature ``eta`` (reward units), or ``None``:
+            a pair is then asked about only if ``sd(d) / max(s, eta) > lambda``.
     """
     if threshold < 0:
         raise ValueError(f"threshold must be >= 0; got {threshold}")
+    if temperature is not None and not (math.isfinite(temperature) and temperature > 0):
+        raise ValueError(f"temperature must be a finite number > 0 or None; got {temperature!r}")
+    scale = noise_std if temperature is None else max(noise_std, temperature)
     order = list(dict.fromkeys(int(i) for i in torch.as_tensor(pool).reshape(-1).tolist()))
     pairs = [(a, b) for k, a in enumerate(order) for b in order[k + 1 :]]
     if not pairs:
@@ -232,7 +244,7 @@ def select_pair(
     mean, variance = difference_posterior(model, X[:, 0], X[:, 1])
     std = variance.sqrt()
     for j in torch.argsort(eubo, descending=True, stable=True).tolist():
-        if float(std[j]) / noise_std <= threshold:
+        if float(std[j]) / scale <= threshold:
             continue
         a, b = fresh[j]
         return PairSelection(
@@ -245,6 +257,7 @@ def select_pair(
                 mean=float(mean[j]),
                 std=float(std[j]),
                 noise_std=float(noise_std),
+                temperature=None if temperature is None else float(temperature),
             ),
             reason="query",
         )

@@ -4,15 +4,28 @@ Daniel et al. 2014, Table I: ``o+ = argmax_o u(o)`` over the library of observed
 outcomes; the rater is asked about ``o+`` only if it is not rated yet and the model is
 uncertain there, ``sigma(o+) / sigma_n > lambda``; otherwise no more questions this
 iteration.
+
+With a :class:`PolicyUpdate` (``lambda_rule="update"`` of the loop) the rule also asks whether
+the answer could matter to the policy update it feeds: REPS weighs a sample ``o`` by
+``w_o ~ exp((R(o) - V(s)) / eta)`` (Peters et al. 2010), so to first order an error ``delta`` of
+the rewards moves ``log w_o`` by ``(delta_o - sum_j w_j delta_j) / eta``, and the uncertainty of
+``o``'s log weight is ``sigma_w(o) / eta`` with ``sigma_w(o) = sd(f(o) - sum_j w_j f(x_j))``
+(:func:`weight_uncertainty`). ``o`` is asked about only while both the rater can still resolve
+it and the update could: ``min(sigma / sigma_n, sigma_w / max(sigma_n, eta)) > lambda``. A
+common offset of the rewards, which REPS ignores, no longer counts; and where the update's
+temperature exceeds the noise (early, while the batch's rewards spread widely) an uncertainty
+that only moves a weight by less than ``exp(lambda)`` asks nothing.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Protocol
 
 import torch
 from botorch.acquisition import AcquisitionFunction
+from botorch.models.model import Model
 from torch import Tensor
 
 from rewardgp.acquisition.functions import evaluate_on
@@ -50,6 +63,8 @@ class Nominee:
         noise_std: The model's rater noise ``sigma_n`` (rating units).
         scale_ratio: On a bounded scale, the ``sigma/sigma_n`` of a raw rating as informative as
             this one (:func:`select_query`'s ``scale``), else ``None``.
+        update_ratio: With a :class:`PolicyUpdate`, ``sigma_w / max(sigma_n, eta)``
+            (:func:`weight_uncertainty`), else ``None``.
     """
 
     index: int
@@ -60,12 +75,61 @@ class Nominee:
     std: float
     noise_std: float
     scale_ratio: float | None = None
+    update_ratio: float | None = None
 
     @property
     def ratio(self) -> float:
         """``sigma(o+) / sigma_n``, the quantity compared with lambda (on a bounded scale, its
-        information-equivalent :attr:`scale_ratio`)."""
-        return self.std / self.noise_std if self.scale_ratio is None else self.scale_ratio
+        information-equivalent :attr:`scale_ratio`; with a policy update, the smaller of that and
+        :attr:`update_ratio`)."""
+        ratio = self.std / self.noise_std if self.scale_ratio is None else self.scale_ratio
+        return ratio if self.update_ratio is None else min(ratio, self.update_ratio)
+
+
+@dataclass(frozen=True)
+class PolicyUpdate:
+    """The policy update a question feeds, as the lambda rule of ``lambda_rule="update"`` sees it.
+
+    Attributes:
+        outcomes: ``n x d`` outcomes the REPS update weighs.
+        weights: ``n`` normalised REPS weights of them under the reward model's mean.
+        temperature: REPS's ``eta`` there (reward units, > 0).
+    """
+
+    outcomes: Tensor
+    weights: Tensor
+    temperature: float
+
+    def __post_init__(self) -> None:
+        if self.outcomes.dim() != 2 or self.weights.shape != self.outcomes.shape[:1]:
+            raise ValueError(
+                f"a policy update needs n x d outcomes and n weights; got {tuple(self.outcomes.shape)} "
+                f"and {tuple(self.weights.shape)}"
+            )
+        if not (math.isfinite(self.temperature) and self.temperature > 0):
+            raise ValueError(f"temperature must be a finite number > 0; got {self.temperature!r}")
+
+
+def weight_uncertainty(model: Model, outcomes: Tensor, update: PolicyUpdate) -> Tensor:
+    """``sigma_w(o) = sd(f(o) - sum_j w_j f(x_j))`` at ``m x d`` outcomes ``o``, each ``m``.
+
+    The posterior standard deviation of an outcome's reward relative to the weighted mean reward
+    of the samples the update weighs: times ``1 / eta``, the first-order uncertainty of its REPS
+    log weight. From the joint posterior covariance ``S`` of ``[o, x]``:
+    ``S_oo - 2 w . S_ox + w' S_xx w``. Unchanged by a common offset of f (``sum_j w_j = 1``).
+
+    Args:
+        model: The reward model (a BoTorch model of one output).
+        outcomes: ``m x d`` outcomes.
+        update: The update's outcomes ``n x d``, weights ``n`` and temperature.
+    """
+    m = outcomes.shape[0]
+    x = torch.cat([outcomes, update.outcomes.to(outcomes)])
+    with torch.no_grad():
+        cov = model.posterior(x).mvn.covariance_matrix
+    w = update.weights.to(cov)
+    var = cov.diagonal()[:m] - 2 * cov[:m, m:] @ w + w @ cov[m:, m:] @ w
+    return var.clamp_min(0.0).sqrt()
 
 
 @dataclass(frozen=True)
@@ -94,6 +158,7 @@ def select_query(
     candidates: Tensor | None = None,
     top_k: int = 1,
     scale: tuple[float, float, float | None] | None = None,
+    update: PolicyUpdate | None = None,
 ) -> Selection:
     """Nominate ``o+`` by the acquisition function and apply the lambda rule.
 
@@ -117,6 +182,8 @@ def select_query(
             rating's mutual information with f
             (:func:`~rewardgp.acquisition.pairs.bounded_rating_information`). Off the scale's
             ends this is ``sigma/sigma_n``; for a reward surely below it, about 0.
+        update: The policy update the answer feeds, or ``None`` (the paper's rule). With it the
+            ratio is also at most ``sigma_w / max(sigma_n, eta)`` (see the module's docstring).
     """
     if threshold < 0:
         raise ValueError(f"threshold must be >= 0; got {threshold}")
@@ -135,6 +202,10 @@ def select_query(
     if scale is not None:
         info = bounded_rating_information(mean, std**2, noise_std=noise, low=scale[0], high=scale[1], step=scale[2])
         ratios = torch.expm1(2 * info).clamp_min(0.0).sqrt()
+    scale_ratios, update_ratios = (ratios if scale is not None else None), None
+    if update is not None:
+        update_ratios = weight_uncertainty(model, library.outcomes[ranked], update) / max(noise, update.temperature)
+        ratios = torch.minimum(ratios, update_ratios)
     for j in range(ranked.numel()):
         if bool(rated[j]) or float(ratios[j]) <= threshold:
             continue
@@ -147,7 +218,8 @@ def select_query(
             acquisition_value=float(values[order[j]]),
             std=float(std[j]),
             noise_std=noise,
-            scale_ratio=None if scale is None else float(ratios[j]),
+            scale_ratio=None if scale_ratios is None else float(scale_ratios[j]),
+            update_ratio=None if update_ratios is None else float(update_ratios[j]),
         )
         return Selection(nominee=nominee, argmax=int(ranked[0]), reason="query")
     # The reason speaks of o+ itself, the argmax.

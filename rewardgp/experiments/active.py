@@ -50,7 +50,13 @@ OUTCOMES = ("features", "raw")
 #: The feedback keys at the values that reproduce a run from before they existed, left out of a run
 #: directory's binding as then (``likelihood=gaussian``: a binding without the key reads ratings as
 #: Gaussian; ``auto``, the default since, is bound).
-_FEEDBACK_DEFAULTS = {"feedback": "ratings", "likelihood": "gaussian", "rating_cost": 1.0, "comparison_cost": 1.0}
+_FEEDBACK_DEFAULTS = {
+    "feedback": "ratings",
+    "likelihood": "gaussian",
+    "rating_cost": 1.0,
+    "comparison_cost": 1.0,
+    "lambda_rule": "noise",
+}
 
 UNBOUND_KEYS = frozenset(
     {"iterations", "resume", "progress", "threads", "run_dir", "plot_every", "host", "port", "allow_remote", "token"}
