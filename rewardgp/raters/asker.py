@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import TypeVar
 
 import torch
 from torch import Tensor
@@ -21,6 +22,8 @@ from rewardgp.raters.feedback import Comparison, Query, Rating
 from rewardgp.raters.human import HumanRater
 from rewardgp.raters.store import RatingStore, StoreMismatchError
 from rewardgp.tasks.base import Rollouts
+
+_Answer = TypeVar("_Answer", Rating, Comparison)
 
 
 def can_compare(rater: object) -> bool:
@@ -107,10 +110,11 @@ def ask_ratings(
     if len(ids) != len(rollouts):
         raise ValueError(f"rollout_ids must have length {len(rollouts)} like rollouts; got {len(ids)}")
 
-    def put(rid: int) -> Query:
-        return store.open_query(rid, iteration=iteration, kind=kind, acquisition_value=acquisition_value, ratio=ratio)
+    def put(j: int) -> Query:
+        return store.open_query(
+            ids[j], iteration=iteration, kind=kind, acquisition_value=acquisition_value, ratio=ratio
+        )
 
-    name = rater_name(rater)
     if isinstance(rater, HumanRater):
         scale = [rater.scale.low, rater.scale.high]
         known = store.get_meta("scale")
@@ -121,35 +125,17 @@ def ask_ratings(
                 f"{store.path} holds ratings on the scale {known[0]:g} .. {known[1]:g}; "
                 f"the rater asks on {scale[0]:g} .. {scale[1]:g}"
             )
-        questions = []
-        for j, rid in enumerate(ids):  # a question is put (opened) only when it is shown
-            q = put(rid)
-            questions.append(q)
-            if q.status != "open":
-                continue
-            expected, at_most = store.expected_queries()
-            shown = dataclasses.replace(q, expected=expected, at_most=at_most)
-            value = rater.ask(rollouts[j], shown, store=store)
-            if store.query(q.query_id).status == "open":
-                store.answer(q.query_id, value, rater=name)
-    else:
-        questions = [put(rid) for rid in ids]
-        todo = [j for j, q in enumerate(questions) if q.status == "open"]
-        if todo:
-            values = torch.as_tensor(rater.rate(rollouts[todo])).reshape(-1)
-            if values.shape[0] != len(todo):
-                raise ValueError(f"the rater returned {values.shape[0]} ratings for {len(todo)} rollouts")
-            state = rater.state_dict() if hasattr(rater, "state_dict") else None
-            store.answer_many(
-                [(questions[j].query_id, float(values[k])) for k, j in enumerate(todo)],
-                rater=name,
-                rater_state=state,
-            )
-        else:  # all answered before: the rater goes on from its state after them
-            state = store.rater_state(questions[-1].query_id)
-            if state is not None and hasattr(rater, "load_state_dict"):
-                rater.load_state_dict(state)
-    return [store.rating(q.query_id) for q in questions]
+    return _ask_batch(
+        store,
+        rater,
+        len(ids),
+        put=put,
+        ask_person=lambda j, shown: rater.ask(rollouts[j], shown, store=store),
+        answer_batch=lambda todo: rater.rate(rollouts[todo]),
+        commit=store.answer_many,
+        read=store.rating,
+        counted=("ratings", "rollouts"),
+    )
 
 
 def ask_comparisons(
@@ -213,39 +199,73 @@ def ask_comparisons(
             "ask it ratings instead"
         )
 
-    def put(x: int, y: int) -> Query:
+    def put(j: int) -> Query:
         return store.open_comparison(
-            x, y, iteration=iteration, kind=kind, acquisition_value=acquisition_value, ratio=ratio
+            *pairs[j], iteration=iteration, kind=kind, acquisition_value=acquisition_value, ratio=ratio
         )
 
+    return _ask_batch(
+        store,
+        rater,
+        len(pairs),
+        put=put,
+        ask_person=lambda j, shown: rater.ask_comparison(first[j], second[j], shown, store=store),
+        answer_batch=lambda todo: rater.compare(first[todo], second[todo]),
+        commit=store.answer_comparisons,
+        read=store.comparison,
+        counted=("answers", "pairs"),
+    )
+
+
+def _ask_batch(
+    store: RatingStore,
+    rater: object,
+    n: int,
+    *,
+    put: Callable[[int], Query],
+    ask_person: Callable[[int, Query], float],
+    answer_batch: Callable[[list[int]], Tensor],
+    commit: Callable[..., object],
+    read: Callable[[int], _Answer | None],
+    counted: tuple[str, str],
+) -> list[_Answer]:
+    """The asking that ratings and comparisons share: question ``j`` of ``n`` is put to the store by
+    ``put(j)`` (the one asked before, if any); a :class:`~rewardgp.raters.human.HumanRater` is asked
+    the open ones one at a time (``ask_person(j, shown question)``), each committed before the next
+    unless it committed it itself; any other rater answers the open ones in one batch
+    (``answer_batch(indices)``), committed in one transaction with its state. With none open (all
+    answered before) the rater's state is set to what it was after the last. ``commit`` is the store's
+    ``answer_many`` or ``answer_comparisons``, ``read`` its ``rating`` or ``comparison``; ``counted``
+    names the answers and the items for the error of a batch of the wrong length."""
     name = rater_name(rater)
     if isinstance(rater, HumanRater):
         questions = []
-        for j, (x, y) in enumerate(pairs):  # a question is put (opened) only when it is shown
-            q = put(x, y)
+        for j in range(n):  # a question is put (opened) only when it is shown
+            q = put(j)
             questions.append(q)
             if q.status != "open":
                 continue
             expected, at_most = store.expected_queries()
             shown = dataclasses.replace(q, expected=expected, at_most=at_most)
-            answer = rater.ask_comparison(first[j], second[j], shown, store=store)
+            value = ask_person(j, shown)
             if store.query(q.query_id).status == "open":
-                store.answer_comparison(q.query_id, answer, rater=name)
+                commit([(q.query_id, value)], rater=name)
     else:
-        questions = [put(x, y) for x, y in pairs]
+        questions = [put(j) for j in range(n)]
         todo = [j for j, q in enumerate(questions) if q.status == "open"]
         if todo:
-            answers = torch.as_tensor(rater.compare(first[todo], second[todo])).reshape(-1)
-            if answers.shape[0] != len(todo):
-                raise ValueError(f"the rater returned {answers.shape[0]} answers for {len(todo)} pairs")
+            values = torch.as_tensor(answer_batch(todo)).reshape(-1)
+            if values.shape[0] != len(todo):
+                answers, items = counted
+                raise ValueError(f"the rater returned {values.shape[0]} {answers} for {len(todo)} {items}")
             state = rater.state_dict() if hasattr(rater, "state_dict") else None
-            store.answer_comparisons(
-                [(questions[j].query_id, float(answers[k])) for k, j in enumerate(todo)],
+            commit(
+                [(questions[j].query_id, float(values[k])) for k, j in enumerate(todo)],
                 rater=name,
                 rater_state=state,
             )
-        else:  # all answered before: the rater goes on from its state after them
+        elif questions:  # all answered before: the rater goes on from its state after them
             state = store.rater_state(questions[-1].query_id)
             if state is not None and hasattr(rater, "load_state_dict"):
                 rater.load_state_dict(state)
-    return [store.comparison(q.query_id) for q in questions]
+    return [read(q.query_id) for q in questions]

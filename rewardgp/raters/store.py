@@ -666,6 +666,20 @@ class RatingStore(ComparisonTable):
                     f"a rating must lie on the run's scale {scale[0]:g} .. {scale[1]:g}; got {value:g} for query {query_id}"
                 )
             checked.append((int(query_id), value))
+        self._commit_answers(checked, comparison=False, rater=rater, rater_state=rater_state)
+        return [self.rating(q) for q, _ in checked]
+
+    def _commit_answers(
+        self, checked: Sequence[tuple[int, float]], *, comparison: bool, rater: str, rater_state: Any
+    ) -> None:
+        """Commit checked answers (``(query_id, value)``, ``nan`` = skipped) to open questions of one
+        kind, ratings or comparisons, in one transaction (all or none): :meth:`answer_many`'s and
+        :meth:`answer_comparisons`'s commit.
+
+        Raises:
+            QueryClosedError: A question is unknown or not open; nothing is changed.
+            ValueError: A question is of the other kind; nothing is changed.
+        """
         state = None if rater_state is None else _state_bytes(rater_state)
         now = time.time()
         with self._transaction() as c:
@@ -677,23 +691,27 @@ class RatingStore(ComparisonTable):
                     raise QueryClosedError(f"there is no question {query_id}")
                 if row["status"] != "open":
                     raise QueryClosedError(f"question {query_id} is closed (already {row['status']}); nothing changed")
-                if row["second_rollout_id"] is not None:
+                if comparison and row["second_rollout_id"] is None:
+                    raise ValueError(
+                        f"question {query_id} asks to rate one rollout, not to compare two: answer it with "
+                        "answer (a rating); nothing changed"
+                    )
+                if not comparison and row["second_rollout_id"] is not None:
                     raise ValueError(
                         f"question {query_id} asks to compare two rollouts, not to rate one: answer it with "
                         "answer_comparison (1, -1, 0 or nan); nothing changed"
                     )
                 skipped = math.isnan(value)
                 self._update(c, "queries", query_id, {"status": "skipped" if skipped else "answered"})
-                answer = {
-                    "query_id": query_id,
-                    "rollout_id": row["rollout_id"],
-                    "value": None if skipped else value,
-                    "rater": rater,
-                    "time": now,
-                    "rater_state": state,
-                }
-                insert(c, "ratings", answer)
-        return [self.rating(q) for q, _ in checked]
+                given = {"rater": rater, "time": now, "rater_state": state}
+                if comparison:
+                    ids = {"first_id": row["rollout_id"], "second_id": row["second_rollout_id"]}
+                    insert(
+                        c, "comparisons", {"query_id": query_id, **ids, "answer": None if skipped else value, **given}
+                    )
+                else:
+                    ids = {"rollout_id": row["rollout_id"]}
+                    insert(c, "ratings", {"query_id": query_id, **ids, "value": None if skipped else value, **given})
 
     _RATING_SQL = (
         "SELECT r.query_id, r.rollout_id, q.iteration, q.kind, r.value, r.rater, r.time, o.outcome,"

@@ -23,8 +23,8 @@ import torch
 from torch import Tensor
 
 from rewardgp.raters.feedback import KINDS, Comparison, Query, comparison_code
-from rewardgp.raters.schema import insert, nan_to_none, none_to_nan, state_bytes
-from rewardgp.raters.store_errors import QueryClosedError, StoreMismatchError
+from rewardgp.raters.schema import insert, nan_to_none, none_to_nan
+from rewardgp.raters.store_errors import StoreMismatchError
 
 
 class ComparisonTable:
@@ -46,6 +46,11 @@ class ComparisonTable:
         raise NotImplementedError
 
     def _query_from_row(self, row: sqlite3.Row) -> Query:
+        raise NotImplementedError
+
+    def _commit_answers(
+        self, checked: Sequence[tuple[int, float]], *, comparison: bool, rater: str, rater_state: Any
+    ) -> None:
         raise NotImplementedError
 
     def open_comparison(
@@ -123,34 +128,7 @@ class ComparisonTable:
     ) -> list[Comparison]:
         """Commit several comparison answers in one transaction (all or none); see :meth:`answer_comparison`."""
         checked = [(int(query_id), comparison_code(value, query_id=query_id)) for query_id, value in answers]
-        state = None if rater_state is None else state_bytes(rater_state)
-        now = time.time()
-        with self._transaction() as c:
-            for query_id, value in checked:
-                row = c.execute(
-                    "SELECT rollout_id, second_rollout_id, status FROM queries WHERE query_id = ?", (query_id,)
-                ).fetchone()
-                if row is None:
-                    raise QueryClosedError(f"there is no question {query_id}")
-                if row["status"] != "open":
-                    raise QueryClosedError(f"question {query_id} is closed (already {row['status']}); nothing changed")
-                if row["second_rollout_id"] is None:
-                    raise ValueError(
-                        f"question {query_id} asks to rate one rollout, not to compare two: answer it with "
-                        "answer (a rating); nothing changed"
-                    )
-                skipped = math.isnan(value)
-                self._update(c, "queries", query_id, {"status": "skipped" if skipped else "answered"})
-                answer = {
-                    "query_id": query_id,
-                    "first_id": row["rollout_id"],
-                    "second_id": row["second_rollout_id"],
-                    "answer": None if skipped else value,
-                    "rater": rater,
-                    "time": now,
-                    "rater_state": state,
-                }
-                insert(c, "comparisons", answer)
+        self._commit_answers(checked, comparison=True, rater=rater, rater_state=rater_state)
         return [self.comparison(q) for q, _ in checked]
 
     _COMPARISON_SQL = (
