@@ -52,7 +52,7 @@ format: $(STAMP)
 	$(VENV)/bin/ruff format .
 
 test: lint $(PEER_STAMP)
-	OMP_NUM_THREADS=$(THREADS) MKL_NUM_THREADS=$(THREADS) MUJOCO_GL=egl $(PY) -m pytest
+	OMP_NUM_THREADS=$(THREADS) MKL_NUM_THREADS=$(THREADS) MUJOCO_GL=egl $(PY) -m pytest --durations=25
 
 demo: $(STAMP)
 	OMP_NUM_THREADS=2 MUJOCO_GL=egl $(PY) -m trainers.active_reward seed=0 run_dir=runs/demo/$$(date +%Y%m%d-%H%M%S)
