@@ -11,7 +11,10 @@ loop's default configuration (UCB, lambda 1.5, costs 1 per question):
   rates on no scale);
 - ``comparisons``: only comparisons (the grasp's initial questions compare random rollouts);
 - ``mixed``: per question the kind of higher mutual information per unit effort (its ratings read
-  by ``likelihood=auto``: bounded on the grasp's scale, Gaussian on the via-point task).
+  by ``likelihood=auto``: bounded on the grasp's scale, Gaussian on the via-point task);
+- ``ratings, update``: ratings (``likelihood=auto``) under ``lambda_rule=update``: asked only while
+  the policy update could also resolve the answer, ``sigma_w / max(sigma_n, eta) > lambda``
+  (:mod:`rewardgp.acquisition.selection`). Developed on via-point seeds 105-109, not on these.
 
 Reported per setting: the gap to the oracle closed (mean, worst seed, and how many seeds end
 below their initial policy), questions asked (ratings + comparisons), effort, and the questions
@@ -51,6 +54,7 @@ SETTINGS: dict[str, dict[str, Any]] = {
     "ratings, bounded": {"keys": {"feedback": "ratings", "likelihood": "bounded"}, "scale": True},
     "comparisons": {"keys": {"feedback": "comparisons"}, "scale": False},
     "mixed": {"keys": {"feedback": "mixed", "likelihood": "auto"}, "scale": False},
+    "ratings, update": {"keys": {"feedback": "ratings", "likelihood": "auto", "lambda_rule": "update"}, "scale": False},
 }
 
 
@@ -132,11 +136,18 @@ def closed(row: dict[str, Any], oracle: dict[str, Any], fraction: float | None =
     return ratings_to_close(row["history"], initial=initial, target=target, fraction=fraction)
 
 
+def iteration_to(row: dict[str, Any], oracle: dict[str, Any], fraction: float) -> int | None:
+    """The policy update (counted from 1) after which ``fraction`` of the gap was first closed (``None``: never)."""
+    initial, gap = row["initial"], oracle["final"] - row["initial"]
+    return next((h["iteration"] + 1 for h in row["history"] if h["true_return"] - initial >= fraction * gap), None)
+
+
 def summarise(rows: list[dict[str, Any]], oracles: dict[int, dict[str, Any]]) -> dict[str, Any]:
     """One setting's table row from its seeds' rows."""
     gaps = [closed(r, oracles[r["seed"]]) for r in rows]
     to_90 = [closed(r, oracles[r["seed"]], 0.9) for r in rows]
     reached = [q for q in to_90 if q is not None]
+    updates = [u for u in (iteration_to(r, oracles[r["seed"]], 0.9) for r in rows) if u is not None]
     final, final_se = mean_se([r["final"] for r in rows])
     return {
         "task": rows[0]["task"],
@@ -156,7 +167,10 @@ def summarise(rows: list[dict[str, Any]], oracles: dict[int, dict[str, Any]]) ->
         "effort_mean": statistics.fmean(r["effort"] for r in rows),
         "queries_to_90": to_90,
         "queries_to_90_median": statistics.median(reached) if reached else None,
+        "queries_to_90_mean": statistics.fmean(reached) if reached else None,
         "reached_90": f"{len(reached)}/{len(rows)}",
+        "updates_to_90": updates,
+        "updates_to_90_median": statistics.median(updates) if updates else None,
         "seconds_per_seed": statistics.fmean(r["seconds"] for r in rows),
         "cpu_seconds_per_seed": statistics.fmean(r["cpu_seconds"] for r in rows),
     }
@@ -165,31 +179,35 @@ def summarise(rows: list[dict[str, Any]], oracles: dict[int, dict[str, Any]]) ->
 def format_table(table: list[dict[str, Any]], oracles: dict[str, dict[int, dict[str, Any]]]) -> str:
     head = (
         f"{'task':10} {'setting':18} {'gap closed':>10} {'worst (seed)':>13} {'<init':>5} {'questions':>9} "
-        f"{'(r + c)':>11} {'effort':>7} {'to 90%':>6} {'reached':>7} {'s/seed':>7} {'cpu s':>7}"
+        f"{'(r + c)':>11} {'effort':>7} {'to 90%':>6} {'reached':>7} {'updates':>7} {'s/seed':>7} {'cpu s':>7}"
     )
     lines = [
         "Feedback kinds (issue 14): default loop (UCB, lambda 1.5, costs 1 per question), seeds "
         + ", ".join(str(s) for s in SEEDS)
         + " (untuned); gap closed = (final - initial) / (oracle - initial), the oracle REPS on the true reward, same seed;",
         "'<init': seeds ending below their initial policy; '(r + c)': ratings + comparisons asked;"
-        " 'to 90%': questions when 90 % of the gap was first closed (median over the seeds reaching it)",
+        " 'to 90%': questions when 90 % of the gap was first closed (median over the seeds reaching it);"
+        " 'updates': policy updates until then (median; the oracle's in the last lines)",
         head,
         "-" * len(head),
     ]
     for t in table:
         q90 = "-" if t["queries_to_90_median"] is None else f"{t['queries_to_90_median']:.0f}"
+        u90 = "-" if t["updates_to_90_median"] is None else f"{t['updates_to_90_median']:.0f}"
         rc = f"{t['rating_queries_mean']:.1f} + {t['comparison_queries_mean']:.1f}"
         lines.append(
             f"{t['task']:10} {t['setting']:18} {t['gap_closed_mean']:>10.3f} "
             f"{t['gap_closed_min']:>7.3f} ({t['worst_seed']}) {t['below_initial']:>5} {t['queries_mean']:>9.1f} "
-            f"{rc:>11} {t['effort_mean']:>7.1f} {q90:>6} {t['reached_90']:>7} {t['seconds_per_seed']:>7.0f} "
+            f"{rc:>11} {t['effort_mean']:>7.1f} {q90:>6} {t['reached_90']:>7} {u90:>7} {t['seconds_per_seed']:>7.0f} "
             f"{t['cpu_seconds_per_seed']:>7.0f}"
         )
     for task, by_seed in oracles.items():
         rows = list(by_seed.values())
+        updates = [u for u in (iteration_to(r, r, 0.9) for r in rows) if u is not None]
         lines.append(
             f"{task}: initial {statistics.fmean(r['initial'] for r in rows):.3f}, oracle "
-            f"{statistics.fmean(r['final'] for r in rows):.3f} (means over the seeds)"
+            f"{statistics.fmean(r['final'] for r in rows):.3f} (means over the seeds); the oracle closes 90 % of its"
+            f" own gap after {statistics.median(updates) if updates else '-'} updates (median)"
         )
     return "\n".join(lines)
 
