@@ -84,7 +84,8 @@ class ActiveExperiment(ActiveConfig):
         rater_options: Keyword arguments of your own rater; for the programmed expert, ``tie_band``
             (the "about equal" band of its comparisons, in scale units).
         rater_noise: The expert's noise (``None``: 7.5 % of the initial policy's reward spread).
-        rater_scale: ``[low, high]``: ratings on this scale (a person: 0..10 by default).
+        rater_scale: ``[low, high]``: ratings on this scale (a person: 0..10 by default), which
+            ``likelihood=auto`` reads as clipped to it (bounded ratings).
         rater_rounding: Whole marks only (needs ``rater_scale`` for the expert).
         host: The web rater's address (another than 127.0.0.1 needs ``allow_remote``).
         port: The web rater's port (0: any free port).
