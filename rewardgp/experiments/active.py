@@ -547,11 +547,11 @@ def run(
         own_gp = config.model != "gp" or bool(config.model_options)
         reward_gp = own_gp or model_factory is not None or isinstance(reward_model, RewardGP)
         feedback_model = config.uses_feedback_model(scale_known=rater_scale(rater) is not None, reward_gp=reward_gp)
-        if feedback_model and own_gp:
+        if (feedback_model or isinstance(reward_model, FeedbackGP)) and own_gp:
             raise ValueError(
                 f"model={config.model!r} is a RewardGP of ratings read as Gaussian; feedback={config.feedback}, "
-                f"likelihood={config.likelihood} learns a FeedbackGP: pass feedback=ratings likelihood=gaussian, "
-                "or model=gp"
+                f"likelihood={config.likelihood} (or a FeedbackGP to start from) learns a FeedbackGP: pass "
+                "feedback=ratings likelihood=gaussian, or model=gp"
             )
         if model_factory is None and reward_model is None and not feedback_model:
             model_factory = model_factory_of(config)

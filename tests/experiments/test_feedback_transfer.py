@@ -64,7 +64,7 @@ def test_the_run_saves_its_feedback_gp_and_it_loads_exactly(source):
 
 
 def test_the_transferred_reward_alone_drives_the_policy(source, tmp_path):
-    model, path = source
+    _, path = source
     task = ToyTask()
     config = replace(BASE, reward_model=str(path), max_queries_per_iteration=0, run_dir=str(tmp_path))
     result = run(config, task=task, rater=NoisyRater(task))
@@ -114,3 +114,11 @@ def test_bounded_ratings_transfer_on_their_scale_and_another_scale_is_refused(tm
 
     with pytest.raises(ValueError, match="on the scale"):
         run(replace(base, reward_model=str(path), run_dir=str(tmp_path / "c")), task=task, rater=OtherScale(task))
+
+
+def test_a_feedback_gp_to_start_from_refuses_another_model(source, tmp_path):
+    _, path = source
+    task = ToyTask()
+    config = replace(BASE, reward_model=str(path), model="matern", run_dir=str(tmp_path))
+    with pytest.raises(ValueError, match="learns a FeedbackGP"):
+        run(config, task=task, rater=NoisyRater(task))
