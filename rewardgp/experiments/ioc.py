@@ -58,6 +58,10 @@ IOC_REWARDS.register("gp", help="a GP on the reward inputs (GPIRL's kernel) plus
 )
 
 
+#: Denoised refits a run with a noise model makes by default (README, "Noisy examples").
+DENOISE_ROUNDS = 3
+
+
 @dataclass(frozen=True)
 class IOCExperiment:
     """One continuous-IOC run.
@@ -81,6 +85,9 @@ class IOCExperiment:
             (:func:`rewardgp.irl.ioc.noisy_laplace_log_likelihood`); 0: eq. 4, exact examples;
             ``None``: ``noise`` where the reward model uses the noise model by default (the GP;
             :attr:`rewardgp.irl.ioc.IOCReward.noise_model_by_default`), 0 otherwise.
+        denoise_rounds: With a noise model (``likelihood_noise > 0``): refits at the examples
+            denoised under the fitted reward (:func:`rewardgp.irl.ioc.fit`'s ``denoise_rounds``);
+            ``None``: :data:`DENOISE_ROUNDS` with a noise model, 0 without.
         max_iter: The fit's L-BFGS iterations.
         seed: Seeds the examples, the control noise, the reward model (inducing inputs) and the
             evaluation, each from its own stream (:mod:`rewardgp._seeds`): the test starts and the
@@ -104,6 +111,7 @@ class IOCExperiment:
     num_inducing: int = 64
     scale_prior_mean: float | None = None
     likelihood_noise: float | None = None
+    denoise_rounds: int | None = None
     max_iter: int = 500
     seed: int = 0
     threads: int = 1
@@ -123,6 +131,8 @@ class IOCExperiment:
             raise ValueError(f"noise must be >= 0; got {self.noise}")
         if self.likelihood_noise is not None and not self.likelihood_noise >= 0:
             raise ValueError(f"likelihood_noise must be >= 0; got {self.likelihood_noise}")
+        if self.denoise_rounds is not None and self.denoise_rounds < 0:
+            raise ValueError(f"denoise_rounds must be >= 0 or None; got {self.denoise_rounds}")
         if self.scale_prior_mean is not None and not self.scale_prior_mean > 0:
             raise ValueError(f"scale_prior_mean must be positive or None; got {self.scale_prior_mean}")
 
@@ -201,6 +211,9 @@ def run_protocol(cfg: IOCExperiment, *, logger: RunLogger | None = None) -> IOCR
         demos,
         scale_prior_mean=cfg.scale_prior_mean,
         noise=likelihood_noise,
+        denoise_rounds=(DENOISE_ROUNDS if likelihood_noise > 0 else 0)
+        if cfg.denoise_rounds is None
+        else cfg.denoise_rounds,
         max_iter=cfg.max_iter,
         progress=cfg.progress,
         callback=log_objective,
@@ -240,6 +253,7 @@ def run_protocol(cfg: IOCExperiment, *, logger: RunLogger | None = None) -> IOCR
         "theta_r": result.theta_r,
         "iterations": result.iterations,
         "rounds": len(result.rounds),
+        "denoise_rounds": result.denoise_rounds,
         "converged": result.converged,
     }
     if isinstance(model, LinearReward):

@@ -414,3 +414,72 @@ def test_noisy_likelihood_gradients_and_fit_with_noise(generator):
     result = fit(task, model, demos, noise=0.05, max_iter=30)
     assert math.isfinite(result.log_likelihood) and result.scale > 0
     assert "log_scale" not in result.params
+
+
+def test_noisy_likelihood_is_the_same_from_any_expansion_point_of_a_quadratic_reward():
+    # For a reward quadratic in the actions the Laplace expansions are exact at any point: the
+    # likelihood with the derivatives taken at u_bar = u + delta (offset = -delta) must equal the
+    # one at the seen u. Linear dynamics x_t = a x_{t-1} + b u_t, one state and one control.
+    from rewardgp.irl.ioc import Linearization, StageDerivatives, noisy_laplace_log_likelihood
+
+    g_ = torch.Generator().manual_seed(5)
+    N, T = 2, 6
+    stage = StageDerivatives(
+        gx=torch.randn(N, T, 1, generator=g_, dtype=torch.float64),
+        gu=torch.randn(N, T, 1, generator=g_, dtype=torch.float64),
+        hxx=-(0.5 + torch.rand(N, T, 1, 1, generator=g_, dtype=torch.float64)),
+        huu=-(1.0 + torch.rand(N, T, 1, 1, generator=g_, dtype=torch.float64)),
+    )
+    a, b = 0.9, 0.7
+    lin = Linearization(
+        A=torch.full((N, T, 1, 1), a, dtype=torch.float64), B=torch.full((N, T, 1, 1), b, dtype=torch.float64)
+    )
+    delta = 0.3 * torch.randn(N, T, 1, generator=g_, dtype=torch.float64)
+    dx, shifts = torch.zeros(N, 1, dtype=torch.float64), []
+    for t in range(T):
+        dx = a * dx + b * delta[:, t]
+        shifts.append(dx)
+    dx = torch.stack(shifts, 1)
+    moved = StageDerivatives(
+        gx=stage.gx + (stage.hxx @ dx.unsqueeze(-1)).squeeze(-1),
+        gu=stage.gu + (stage.huu @ delta.unsqueeze(-1)).squeeze(-1),
+        hxx=stage.hxx,
+        huu=stage.huu,
+    )
+    for scale, sigma in ((3.0, 0.4), (40.0, 0.05)):
+        here, _ = noisy_laplace_log_likelihood(stage, lin, noise=sigma, scale=scale)
+        there, ok = noisy_laplace_log_likelihood(moved, lin, noise=sigma, scale=scale, offset=-delta)
+        assert bool(ok.all())
+        assert_close(there, here, 1e-10)
+    with pytest.raises(ValueError, match="offset"):
+        noisy_laplace_log_likelihood(stage, lin, noise=0.1, scale=1.0, offset=delta[:, :-1])
+
+
+def test_denoise_finds_the_mode_and_recovers_clean_examples():
+    # Locally optimal plane examples under the true reward, perturbed by control noise: under the
+    # true reward with a large scale the mode of s r(u*) - ||u - u*||^2 / (2 sigma^2) is near the
+    # clean controls, far nearer than the seen ones, and the gradient there vanishes.
+    from rewardgp.irl.ioc import denoise
+    from rewardgp.irl.trajopt import demonstrations
+
+    task = Plane(horizon=8)
+    clean = demonstrations(task, 4, optimal="local", restarts=2, generator=torch.Generator().manual_seed(3))
+    eps = 0.05 * torch.randn(clean.controls.shape, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+    demos = Trajectories(clean.starts, clean.controls + eps)
+    model = LinearReward.for_task(task)
+    w = torch.zeros(25, dtype=torch.float64)
+    w[12], w[[6, 8, 16, 18]] = 10 / 40, -15 / 40
+    params = {"state_weights": w}
+    likelihood = Likelihood(task, model, demos, noise=0.05)
+    scale = 1e5
+    u = denoise(likelihood, params, scale=scale)
+    assert float((u - clean.controls).norm()) < 0.05 * float(eps.norm())
+    at = Likelihood(task, model, demos, noise=0.05, expansion=u)
+    stage = at.stage(params)
+    d = 1.0 / (scale * 0.05**2)
+    gradient = action_gradient(stage, at.lin) + d * (demos.controls - u)
+    assert float(gradient.abs().max()) < 1e-6
+    # At scale -> 0 the reward does not matter: the mode is the seen controls.
+    assert_close(denoise(likelihood, params, scale=1e-9), demos.controls, 1e-6)
+    with pytest.raises(ValueError, match="noise"):
+        Likelihood(task, model, demos, expansion=u)

@@ -35,7 +35,7 @@ from rewardgp.irl.ioc.derivatives import (
     linearize,
     stage_derivatives,
 )
-from rewardgp.irl.ioc.fit import AugLagRound, IOCResult, Likelihood, Profile, find_feasible_dummy, fit
+from rewardgp.irl.ioc.fit import AugLagRound, IOCResult, Likelihood, Profile, denoise, find_feasible_dummy, fit
 from rewardgp.irl.ioc.laplace import LaplaceTerms, dense_action_hessian, laplace_terms, noisy_laplace_log_likelihood
 from rewardgp.irl.ioc.rewards import GPReward, IOCReward, LinearReward, farthest_points
 
@@ -62,6 +62,7 @@ __all__ = [
     "farthest_points",
     "feature_derivatives",
     "find_feasible_dummy",
+    "denoise",
     "fit",
     "grad_and_hessian",
     "input_derivatives",

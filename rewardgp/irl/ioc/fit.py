@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 from torch import Tensor
@@ -74,6 +74,11 @@ class Likelihood:
             the examples (:func:`rewardgp.irl.ioc.noisy_laplace_log_likelihood`); 0: the examples
             are exact MaxEnt samples (eq. 4) and the scale is profiled out (:meth:`profile`);
             positive: the scale is a parameter (:meth:`noisy`).
+        expansion: ``N x T x d_u`` controls to expand the reward at instead of the examples'
+            own (with ``noise > 0`` only; the denoised examples, :func:`denoise`): every
+            derivative is taken along the paths they drive from the examples' starts, and the
+            seen controls enter as ``offset = u - expansion``
+            (:func:`rewardgp.irl.ioc.noisy_laplace_log_likelihood`).
     """
 
     def __init__(
@@ -84,6 +89,7 @@ class Likelihood:
         *,
         scale_prior_mean: float | None = None,
         noise: float = 0.0,
+        expansion: Tensor | None = None,
     ) -> None:
         if demos.controls.shape[-1] != task.control_dim or demos.starts.shape[-1] != task.state_dim:
             raise ValueError(
@@ -101,12 +107,24 @@ class Likelihood:
         self.reward = reward
         self.demos = demos
         self.scale_prior_mean = scale_prior_mean
+        self.offset: Tensor | None = None
+        at = demos
+        if expansion is not None:
+            if self.noise == 0:
+                raise ValueError("an expansion point other than the examples needs noise > 0")
+            if expansion.shape != demos.controls.shape:
+                raise ValueError(
+                    f"expansion must have the controls' shape {tuple(demos.controls.shape)}; got {tuple(expansion.shape)}"
+                )
+            at = Trajectories(demos.starts, expansion.detach().to(demos.controls))
+            self.offset = demos.controls - at.controls
+        self.expansion = at.controls
         with torch.no_grad():
-            states = task.rollout(demos.starts, demos.controls)
-        self.lin = linearize(task, demos)
+            states = task.rollout(at.starts, at.controls)
+        self.lin = linearize(task, at)
         self.inputs = input_derivatives(task, states)
         self.prepared = reward.prepare(self.inputs.z)
-        self.control_grads, self.control_hessians = feature_derivatives(reward.control_features, demos.controls)
+        self.control_grads, self.control_hessians = feature_derivatives(reward.control_features, at.controls)
 
     def stage(self, params: dict[str, Tensor], factor: object | None = None) -> StageDerivatives:
         """The normalised reward's stage derivatives at the demonstrations, differentiable in ``params``."""
@@ -159,7 +177,7 @@ class Likelihood:
         """
         scale = torch.exp(log_scale)
         ll, ok = noisy_laplace_log_likelihood(
-            self.stage(params, factor), self.lin, noise=self.noise, scale=scale, dummy=theta_r
+            self.stage(params, factor), self.lin, noise=self.noise, scale=scale, dummy=theta_r, offset=self.offset
         )
         ll = ll.sum() if bool(ok.all()) else ll.sum() * 0.0 - math.inf
         s0 = self.scale_prior_mean
@@ -237,6 +255,9 @@ class IOCResult:
         evaluations: Objective evaluations over all rounds.
         seconds: Wall time of the fit, precomputation included.
         converged: Whether ``theta_r`` reached the tolerance and the last round's L-BFGS converged.
+        expansion: With noisy examples and ``denoise_rounds > 0``: ``N x T x d_u``, the denoised
+            controls the last fit expanded the reward at (:func:`denoise`); else ``None``.
+        denoise_rounds: How many denoised refits ran.
     """
 
     params: dict[str, Tensor]
@@ -251,6 +272,8 @@ class IOCResult:
     evaluations: int
     seconds: float
     converged: bool
+    expansion: Tensor | None = None
+    denoise_rounds: int = 0
 
 
 # The value handed to L-BFGS where -H is not positive definite: large but finite, so that its
@@ -299,6 +322,7 @@ def fit(
     tolerance_grad: float = 1e-4,
     tolerance_change: float = 1e-9,
     always_dummy: bool = False,
+    denoise_rounds: int = 0,
     generator: torch.Generator | None = None,
     progress: bool | None = None,
     callback: Callable[[int, float], None] | None = None,
@@ -337,6 +361,10 @@ def fit(
         tolerance_change: L-BFGS's tolerance on the change of the objective, relative to the
             objective's magnitude at the start of the round.
         always_dummy: Run the dummy-feature schedule even from a feasible start.
+        denoise_rounds: With ``noise > 0``: after the fit, this many times, denoise the
+            examples under the fitted reward (:func:`denoise`) and refit from where the last fit
+            ended with the reward expanded at the denoised controls (``expansion`` of
+            :class:`Likelihood`): an iterated Laplace approximation of the noise integral.
         generator: For the initial parameters.
         progress: Show progress, one step per objective evaluation (``None``: unless
             ``REWARDGP_PROGRESS=0``; :func:`rewardgp._progress.progress`).
@@ -348,14 +376,118 @@ def fit(
     Returns:
         An :class:`IOCResult`.
     """
+    if denoise_rounds < 0:
+        raise ValueError(f"denoise_rounds must be >= 0; got {denoise_rounds}")
     started = time.perf_counter()
+    options = {
+        "max_iter": max_iter,
+        "max_rounds": max_rounds,
+        "tolerance": tolerance,
+        "tolerance_grad": tolerance_grad,
+        "tolerance_change": tolerance_change,
+        "always_dummy": always_dummy,
+        "progress": progress,
+        "callback": callback,
+    }
     likelihood = Likelihood(task, reward, demos, scale_prior_mean=scale_prior_mean, noise=noise)
     params = {k: v.detach().clone() for k, v in (init or reward.initial_params(generator=generator)).items()}
+    result = _fit(likelihood, params, **options)  # type: ignore[arg-type]
+    expansion = None
+    rounds = result.rounds
+    iterations, evaluations = result.iterations, result.evaluations
+    done = 0
+    for _ in range(denoise_rounds if noise > 0 else 0):
+        expansion = denoise(likelihood, result.params, scale=result.scale)
+        likelihood = Likelihood(
+            task, reward, demos, scale_prior_mean=scale_prior_mean, noise=noise, expansion=expansion
+        )
+        warm = {**result.params, "log_scale": torch.log(torch.as_tensor(result.scale, dtype=reward.dtype))}
+        result = _fit(likelihood, warm, **options)  # type: ignore[arg-type]
+        rounds += result.rounds
+        iterations += result.iterations
+        evaluations += result.evaluations
+        done += 1
+    return replace(
+        result,
+        rounds=rounds,
+        iterations=iterations,
+        evaluations=evaluations,
+        seconds=time.perf_counter() - started,
+        expansion=expansion,
+        denoise_rounds=done,
+    )
+
+
+def denoise(
+    likelihood: Likelihood, params: dict[str, Tensor], *, scale: float, max_steps: int = 30, tolerance: float = 1e-9
+) -> Tensor:
+    """The examples' controls denoised under the reward at ``params``: per example, the mode
+    ``u_bar`` of ``s r(u*) - ||u - u*||^2 / (2 sigma^2)`` over ``u*`` (``u`` the seen controls,
+    ``sigma`` the likelihood's noise), by damped Newton steps from ``likelihood``'s expansion
+    point. Each step is the Riccati solve of :func:`laplace_terms` with ``H - d I`` and
+    ``g + d (u - u_bar)``, ``d = 1 / (s sigma^2)``, halved until the objective rises; an example
+    whose ``-H + d I`` is not positive definite stays where it is.
+
+    Returns:
+        ``N x T x d_u`` denoised controls (detached).
+    """
+    if likelihood.noise <= 0:
+        raise ValueError("denoising needs a likelihood with noise > 0")
+    task, reward, demos = likelihood.task, likelihood.reward, likelihood.demos
+    seen = demos.controls.detach()
+    d = 1.0 / (float(scale) * likelihood.noise**2)
+    fixed = reward.fixed({k: v.detach() for k, v in params.items()})
+
+    def value(u: Tensor) -> Tensor:
+        return fixed.returns(task, Trajectories(demos.starts, u)) - 0.5 * d * ((seen - u) ** 2).sum((-1, -2))
+
+    with torch.no_grad():
+        u = likelihood.expansion.detach().clone()
+        current = value(u)
+        for _ in range(max_steps):
+            at = Likelihood(task, reward, demos, noise=likelihood.noise, expansion=u)
+            stage = at.stage({k: v.detach() for k, v in params.items()})
+            stage = StageDerivatives(gx=stage.gx, gu=stage.gu + d * (seen - u), hxx=stage.hxx, huu=stage.huu)
+            terms = laplace_terms(stage, at.lin, dummy=d, solve=True)
+            step = torch.where(terms.feasible[:, None, None], terms.h, torch.zeros_like(terms.h))
+            moved = torch.zeros(u.shape[0], dtype=torch.bool, device=u.device)
+            size = 1.0
+            while size > 1e-4 and not bool(moved.all()):
+                trial = u - size * step
+                better = (value(trial) > current) & ~moved
+                u = torch.where(better[:, None, None], trial, u)
+                moved = moved | better | (step.abs().amax((-1, -2)) == 0)
+                size *= 0.5
+            new = value(u)
+            change = float((new - current).abs().max())
+            current = new
+            if change <= tolerance * max(1.0, float(current.abs().max())):
+                break
+    return u
+
+
+def _fit(
+    likelihood: Likelihood,
+    params: dict[str, Tensor],
+    *,
+    max_iter: int,
+    max_rounds: int,
+    tolerance: float,
+    tolerance_grad: float,
+    tolerance_change: float,
+    always_dummy: bool,
+    progress: bool | None,
+    callback: Callable[[int, float], None] | None,
+) -> IOCResult:
+    """:func:`fit`'s augmented Lagrangian rounds on one :class:`Likelihood` from ``params``
+    (which may hold ``log_scale`` when the examples are noisy)."""
+    started = time.perf_counter()
+    reward, noise = likelihood.reward, likelihood.noise
     with torch.no_grad():
         feasible_start = bool(likelihood.terms(params).feasible.all())
     use_dummy = always_dummy or not feasible_start
     theta_r = find_feasible_dummy(likelihood, params) if use_dummy else 0.0
-    if noise > 0:
+    if noise > 0 and "log_scale" not in params:
         with torch.no_grad():
             params["log_scale"] = torch.log(likelihood.profile(params, theta_r).scale).to(reward.dtype)
     constraints: dict[str, Constraint] = dict(reward.constraints())

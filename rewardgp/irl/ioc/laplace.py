@@ -143,6 +143,7 @@ def noisy_laplace_log_likelihood(
     noise: float,
     scale: Tensor | float,
     dummy: Tensor | float = 0.0,
+    offset: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
     """The Laplace likelihood of examples that are Gaussian perturbations of MaxEnt samples.
 
@@ -165,6 +166,19 @@ def noisy_laplace_log_likelihood(
     becomes ``-||H^-1 g||^2 / (2 sigma^2)``: an example may sit a Newton step of about ``sigma``
     from the reward's local optimum.
 
+    **Another expansion point.** The expansion need not be at the seen ``u``: at any ``u_bar``
+    (``offset = u - u_bar``; ``g``, ``H`` of ``r`` at ``u_bar``) the Laplace expansion of the
+    numerator ``int N(u; u*, sigma^2 I) exp(s r(u*)) du*`` and of ``Z = int exp(s r(u*)) du*`` gives::
+
+        log P(u) = -(s d / 2) ||offset||^2 + s/2 (q(0) - q~(d)) + 1/2 (l(0) - l(d)) - n log sigma - (n/2) log 2 pi,
+        q~(d) = -(g + d offset)^T (P + d I)^-1 (g + d offset),
+
+    the same when ``r`` is quadratic, and exact for the numerator where its integrand peaks, at
+    the mode of ``s r(u*) - ||u - u*||^2 / (2 sigma^2)`` (``g + d offset = 0``; ``u_bar`` is then
+    the denoised example, :func:`rewardgp.irl.ioc.fit.denoise`). Expanded at the seen ``u``, the
+    quadratic model must reach from ``u`` to the optimum a noise away, which fails where the
+    reward bends over that distance (next to a pit on the plane: README, "Noisy examples").
+
     Args:
         stage: The per-step derivatives of the normalised reward ``r`` at the examples.
         lin: The dynamics Jacobians there.
@@ -172,6 +186,8 @@ def noisy_laplace_log_likelihood(
         scale: ``s > 0``, the reward's scale (the demonstrator's inverse temperature; a scalar,
             may require grad).
         dummy: A dummy weight added to ``-H`` in both solves (:func:`laplace_terms`).
+        offset: ``N x T x d_u``, ``u - u_bar``, the seen controls less the expansion point at
+            which ``stage`` and ``lin`` were taken (``None``: 0, the expansion at the seen ``u``).
 
     Returns:
         ``(log_likelihood, feasible)``, ``N`` each; ``-inf`` where ``-H + dummy I`` is not positive definite.
@@ -183,9 +199,18 @@ def noisy_laplace_log_likelihood(
     dummy = torch.as_tensor(dummy, dtype=dtype, device=stage.gx.device)
     T, d_u = stage.gu.shape[1], stage.gu.shape[2]
     n = T * d_u
+    d = 1.0 / (scale * noise**2)
     exact = laplace_terms(stage, lin, dummy=dummy)
-    spread = laplace_terms(stage, lin, dummy=dummy + 1.0 / (scale * noise**2))
-    ll = 0.5 * scale * (exact.quadratic - spread.quadratic) + 0.5 * (exact.log_det - spread.log_det)
+    if offset is None:
+        spread = laplace_terms(stage, lin, dummy=dummy + d)
+        ll = 0.5 * scale * (exact.quadratic - spread.quadratic) + 0.5 * (exact.log_det - spread.log_det)
+    else:
+        if offset.shape != stage.gu.shape:
+            raise ValueError(f"offset must have the controls' shape {tuple(stage.gu.shape)}; got {tuple(offset.shape)}")
+        shifted = StageDerivatives(gx=stage.gx, gu=stage.gu + d * offset, hxx=stage.hxx, huu=stage.huu)
+        spread = laplace_terms(shifted, lin, dummy=dummy + d)
+        ll = 0.5 * scale * (exact.quadratic - spread.quadratic) + 0.5 * (exact.log_det - spread.log_det)
+        ll = ll - 0.5 * scale * d * (offset * offset).sum((-1, -2))
     ll = ll - n * math.log(noise) - 0.5 * n * math.log(2.0 * math.pi)
     ok = exact.feasible & spread.feasible
     return torch.where(ok, ll, torch.full_like(ll, -math.inf)), ok
