@@ -52,9 +52,23 @@ TRANSFER_ITERATIONS = 20
 MODELS = {
     "gp_features": ("GP on hand features (default)", "features", "gp", {}),
     "gp_raw": ("GP on raw outcomes", "raw", "gp", {}),
+    "gp_raw_ard": ("GP on raw outcomes, ARD", "raw", "gp", {"ard": True}),
     "deep_raw": ("deep kernel on raw, ratings only", "raw", "deep_sequence", {}),
     "deep_pretrained": ("deep kernel on raw + unrated library", "raw", "deep_sequence_pretrained", {}),
     "deep_gp_sum": ("deep kernel + raw GP kernel, ratings only", "raw", "deep_sequence", {"distance": "gp_sum"}),
+    "deep_gp_sum_noise": (
+        "deep kernel + raw GP kernel and noise, ratings only",
+        "raw",
+        "deep_sequence",
+        {"distance": "gp_sum", "raw_noise": True},
+    ),
+    "deep_product": ("deep kernel x raw SE, ratings only", "raw", "deep_sequence", {"distance": "product"}),
+    "deep_product2": (
+        "deep kernel x raw SE (2x scale), ratings only",
+        "raw",
+        "deep_sequence",
+        {"distance": "product", "distance_scale": 2.0},
+    ),
     "deep_pretrained_gp_sum": (
         "deep kernel + raw GP kernel, unrated library",
         "raw",
@@ -159,7 +173,7 @@ def one_run(
     spec = experiment(task, config, seed=seed, iterations=iterations, noise=noise, run_dir=run_dir)
     rater = None if config.mode == "oracle" else make_rater(spec, built)
     source = None if reward_model is None else load_reward_model(reward_model)
-    factory = None if model == "gp" else (lambda o, r: build_model(model, o, r, **options))
+    factory = None if model == "gp" and not options else (lambda o, r: build_model(model, o, r, **options))
     learner = ActiveRewardLearner(built, rater, config, seed=seed, reward_model=source, model_factory=factory)
     walls, cpus = [], []
     refit = learner._refit
@@ -484,6 +498,29 @@ def offline_text(results: dict[str, dict[str, dict[int, list]]]) -> str:
 # --------------------------------------------------------------------------- main
 
 
+def merge_loop(text: str, payload: dict[str, Any]) -> tuple[str, dict[str, Any]]:
+    """The loop section with the saved tables of the tasks this run left out (``--loop-tasks``)
+    kept as they were, each marked as from the earlier run."""
+    path = RESULTS / "raw_outcomes.json"
+    saved = json.loads(path.read_text()).get("loop") if path.exists() else None
+    if not saved:
+        return text, payload
+
+    def by_task(table: str) -> dict[str, str]:
+        return {t: b for b in table.split("\n\n") for t in TASKS if b.startswith(f"{t}: ")}
+
+    blocks, new_blocks = by_task(saved["text"]), by_task(text)
+    footer = text.split("\n\n")[-1]
+    out, merged = [], dict(payload)
+    for task in TASKS:
+        if task in new_blocks:
+            out.append(new_blocks[task])
+        elif task in blocks:
+            out.append(blocks[task] + f"\n(not rerun: from the earlier run, {saved['machine']})")
+            merged[task] = saved["payload"][task]
+    return "\n\n".join([*out, footer]), merged
+
+
 def write(sections: dict[str, tuple[str, Any]]) -> None:
     """Merge ``sections`` into ``results/raw_outcomes.txt`` and ``.json`` (other sections kept)."""
     path = RESULTS / "raw_outcomes.json"
@@ -537,7 +574,8 @@ def main() -> None:
         return
     if "loop" in sections:
         text, payload = loop_table(loop_rows(args))
-        write({"loop": (text, {t: {k: {**v, "runs": None} for k, v in p["rows"].items()} for t, p in payload.items()})})
+        slim = {t: {k: {**v, "runs": None} for k, v in p["rows"].items()} for t, p in payload.items()}
+        write({"loop": merge_loop(text, slim)})
     if "transfer" in sections:
         if payload is None:  # the box rows for the title, from the loop section's saved results
             saved = (

@@ -285,15 +285,17 @@ class RawDistance(nn.Module):
         median = float(pairs.median())
         self.lengthscale.fill_(self.scale * (median if median > 0 else math.sqrt(u.shape[-1])))
 
-    def fit_scale(self, outcomes: Tensor, ratings: Tensor) -> None:
+    def fit_scale(self, outcomes: Tensor, ratings: Tensor) -> Tensor:
         """``gp_sum``: the plain reward GP's (isotropic SE, its priors) hyperparameters on
-        ``(outcomes, ratings)``, fitted by its marginal likelihood (BoTorch), held as ``k_gp``'s."""
+        ``(outcomes, ratings)``, fitted by its marginal likelihood (BoTorch), held as ``k_gp``'s;
+        returns that GP's standardised noise variance (a scalar)."""
         from rewardgp.models.gp import RewardGP  # not at the top: gp imports the registry
 
         gp = RewardGP(outcomes.detach(), ratings.detach()).fit()
         kernel = gp.covar_module
         self.lengthscale.fill_(float(kernel.base_kernel.lengthscale.detach().reshape(())))
         self.fixed_outputscale.fill_(float(kernel.outputscale.detach().reshape(())))
+        return gp.likelihood.noise.detach().reshape(())
 
     def outputscale(self) -> Tensor:
         """``s_raw`` (a scalar): trained (``sum``), fitted by the raw GP (``gp_sum``) or 1."""
@@ -353,6 +355,7 @@ class SequenceDeepKernelRewardGP(DeepKernelRewardGP):
         priors: bool = True,
         distance: str = "none",
         distance_scale: float = 1.0,
+        raw_noise: bool = False,
     ) -> None:
         """A deep-kernel reward GP on raw ``(outcomes, ratings)``, unfitted (call :meth:`fit`).
 
@@ -375,10 +378,15 @@ class SequenceDeepKernelRewardGP(DeepKernelRewardGP):
             distance: ``none``, or how a fixed-scale SE on the standardised recording joins the
                 deep kernel, ``sum`` or ``product`` (:class:`RawDistance`).
             distance_scale: Its lengthscale over the training outcomes' median pairwise distance.
+            raw_noise: With ``distance="gp_sum"``, hold the noise at the plain raw GP's fit too
+                (the deep kernel's marginal likelihood shrinks it as the network correlates the
+                ratings, Ober et al. 2021, and the lambda rule then asks about everything).
         """
         outcomes = torch.as_tensor(outcomes)
         if distance not in DISTANCES:
             raise ValueError(f"distance must be one of {DISTANCES}; got {distance!r}")
+        if raw_noise and distance != "gp_sum":
+            raise ValueError(f"raw_noise=True needs distance='gp_sum'; got distance={distance!r}")
         if outcomes.dim() != 2:
             raise ValueError(f"outcomes must have 2 dimensions; got shape {tuple(outcomes.shape)}")
         channels = _split_shape(outcomes.shape[-1], samples)
@@ -411,6 +419,7 @@ class SequenceDeepKernelRewardGP(DeepKernelRewardGP):
             priors=priors,
         )
         self._generator = generator
+        self.raw_noise = bool(raw_noise)
         #: The SE on the raw recording beside the deep kernel (``None`` with ``distance="none"``).
         self.raw_distance: RawDistance | None = None
         if distance != "none":
@@ -438,6 +447,7 @@ class SequenceDeepKernelRewardGP(DeepKernelRewardGP):
                 "noise_lower": float(noise_lower),
                 "priors": bool(priors),
                 **({"distance": distance, "distance_scale": float(distance_scale)} if distance != "none" else {}),
+                **({"raw_noise": True} if raw_noise else {}),
                 **self._extra_spec(),
             },
         )
@@ -489,7 +499,8 @@ class SequenceDeepKernelRewardGP(DeepKernelRewardGP):
     def _trained_parameters(self) -> tuple[list[nn.Parameter], list[nn.Parameter]]:
         network = list(self.feature_extractor.parameters())
         ids = {id(p) for p in network}
-        rest = [p for name, p in self.named_parameters() if id(p) not in ids and not name.startswith("autoencoder.")]
+        fixed = ("autoencoder.", "likelihood.") if self.raw_noise else ("autoencoder.",)
+        rest = [p for name, p in self.named_parameters() if id(p) not in ids and not name.startswith(fixed)]
         return network, rest
 
     def loo_log_predictive(self) -> Tensor:
@@ -526,7 +537,9 @@ class SequenceDeepKernelRewardGP(DeepKernelRewardGP):
         if self.raw_distance is not None:  # in the extractor's standardisation, which pretraining may reset
             self.raw_distance.set_from(self._standardized(self.train_inputs[0]))
             if self.raw_distance.kind == "gp_sum":
-                self.raw_distance.fit_scale(self.outcomes, self.ratings)
+                noise = self.raw_distance.fit_scale(self.outcomes, self.ratings)
+                if self.raw_noise:
+                    self.likelihood.noise = noise
         mll = ExactMarginalLogLikelihood(self.likelihood, self)
         mll.train()
         network, rest = self._trained_parameters()
