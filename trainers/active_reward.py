@@ -27,21 +27,23 @@ from trainers._app import hydra_main
 #: Hydra's run directory template (the library's default, with interpolations of the swept keys).
 DEFAULTS = {
     "run_dir": "runs/active_reward/${rewardgp_task:${task},${env_id}}_${rewardgp_label:${mode},${acquisition}}"
-    "_l${threshold}_s${seed}${rewardgp_outcomes:${outcomes}}${rewardgp_feedback:${feedback},${likelihood}}"
+    "_l${threshold}_s${seed}${rewardgp_outcomes:${outcomes}}${rewardgp_feedback:${feedback},${likelihood},${lambda_rule}}"
 }
 #: What REWARDGP_SMOKE=1 changes: a few short iterations (the README's commands run so in the tests).
 SMOKE = {"iterations": 2, "rollouts_per_iteration": 8, "eval_rollouts": 8, "plot_every": 1, "port": 0}
 
 
 def _register_feedback_resolver() -> None:
-    """``${rewardgp_feedback:FEEDBACK,LIKELIHOOD}``: the run directory's suffix for the feedback keys
+    """``${rewardgp_feedback:FEEDBACK,LIKELIHOOD,LAMBDA_RULE}``: the run directory's suffix for the feedback keys
     (:func:`rewardgp.experiments.active.feedback_suffix`, empty at their defaults)."""
     from omegaconf import OmegaConf
 
     if not OmegaConf.has_resolver("rewardgp_feedback"):
         OmegaConf.register_new_resolver(
             "rewardgp_feedback",
-            lambda feedback, likelihood: feedback_suffix(ActiveConfig(feedback=feedback, likelihood=likelihood)),
+            lambda feedback, likelihood, rule: feedback_suffix(
+                ActiveConfig(feedback=feedback, likelihood=likelihood, lambda_rule=rule)
+            ),
         )
 
 

@@ -231,9 +231,10 @@ def default_run_dir(config: ActiveExperiment) -> str:
 def feedback_suffix(config: ActiveConfig) -> str:
     """``""`` for ratings with the likelihood ``auto`` (the default) or ``gaussian`` (which it is
     without a scale; so a run started before ``auto`` was the default keeps its directory), else
-    ``_FEEDBACK`` and/or ``_bounded``."""
+    ``_FEEDBACK`` and/or ``_bounded``, and ``_update`` for ``lambda_rule=update``."""
     parts = [config.feedback] if config.feedback != "ratings" else []
     parts += [config.likelihood] if config.likelihood not in ("auto", "gaussian") else []
+    parts += [config.lambda_rule] if config.lambda_rule != "noise" else []
     return "".join(f"_{p}" for p in parts)
 
 

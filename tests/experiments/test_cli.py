@@ -194,3 +194,24 @@ def test_a_task_and_a_rater_of_your_own_run_from_the_command_line(tmp_path):
     assert summary["experiment"]["rater_options"] == {"seed": 3}
     with RatingStore(run_dir / "ratings.sqlite") as store:
         assert {r.rater for r in store.ratings()} == {"NoisyRater"} and len(store.ratings()) == summary["queries"]
+
+
+def test_each_non_default_loop_rule_gets_its_own_default_run_directory():
+    """The trainer's ``run_dir`` template and the library's ``default_run_dir`` name the same
+    directory, with a suffix per non-default feedback key (``lambda_rule=update`` included), so
+    a run with another rule never lands in, and is refused by, the default run's directory."""
+    from dataclasses import replace
+
+    from omegaconf import OmegaConf
+
+    from rewardgp.experiments.active import ActiveExperiment, default_run_dir
+    from trainers import _app, active_reward
+
+    _app._register_resolvers()
+    active_reward._register_feedback_resolver()
+    base = ActiveExperiment(seed=7)
+    for changed in ({}, {"lambda_rule": "update"}, {"feedback": "mixed", "lambda_rule": "update"}):
+        config = replace(base, **changed)
+        node = OmegaConf.create({**OmegaConf.to_container(OmegaConf.structured(config)), **active_reward.DEFAULTS})
+        assert node.run_dir == default_run_dir(config)
+    assert default_run_dir(replace(base, lambda_rule="update")).endswith("_s7_update")
