@@ -62,7 +62,8 @@ def source_model(tmp_path_factory):
     """The grasp reward learned on the medium box: ten iterations of the loop, rated by the expert."""
     task = GraspTask("box_medium")
     expert = ProgrammedExpert(task, noise_std=0.25, scale=(0, 10), generator=torch.Generator().manual_seed(0))
-    learner = ActiveRewardLearner(task, expert, ActiveConfig(eval_rollouts=60), seed=0)
+    # likelihood=gaussian: a RewardGP of the ratings (on this scale the default reads them as bounded, a FeedbackGP)
+    learner = ActiveRewardLearner(task, expert, ActiveConfig(eval_rollouts=60, likelihood="gaussian"), seed=0)
     for _ in range(10):
         learner.step()
     path = save_reward_model(learner.model, tmp_path_factory.mktemp("source") / "box_medium.pt")
