@@ -81,10 +81,13 @@ class IOCExperiment:
         num_inducing: ``reward=gp``: inducing inputs.
         scale_prior_mean: The prior mean of the reward's scale (:class:`rewardgp.irl.ioc.Profile`);
             ``None``: the reward model's own (:attr:`rewardgp.irl.ioc.IOCReward.scale_prior_mean`).
-        likelihood_noise: The control noise the likelihood assumes
-            (:func:`rewardgp.irl.ioc.noisy_laplace_log_likelihood`); 0: eq. 4, exact examples;
-            ``None``: ``noise`` where the reward model uses the noise model by default (the GP;
-            :attr:`rewardgp.irl.ioc.IOCReward.noise_model_by_default`), 0 otherwise.
+        likelihood_noise: The control noise the likelihood assumes (given, not estimated:
+            :func:`rewardgp.irl.ioc.noisy_laplace_log_likelihood`); 0: eq. 4, exact examples;
+            ``None``: ``noise`` where the reward model uses the noise model by default (both
+            rewards; :attr:`rewardgp.irl.ioc.IOCReward.noise_model_by_default`), 0 otherwise.
+            With a noise model a linear reward gets the weight prior
+            :attr:`rewardgp.irl.ioc.LinearReward.noisy_weight_prior_std` unless ``reward_options``
+            names one.
         denoise_rounds: With a noise model (``likelihood_noise > 0``): refits at the examples
             denoised under the fitted reward (:func:`rewardgp.irl.ioc.fit`'s ``denoise_rounds``);
             ``None``: :data:`DENOISE_ROUNDS` with a noise model, 0 without.
@@ -200,6 +203,16 @@ def run_protocol(cfg: IOCExperiment, *, logger: RunLogger | None = None) -> IOCR
     likelihood_noise = cfg.likelihood_noise
     if likelihood_noise is None:
         likelihood_noise = cfg.noise if model.noise_model_by_default else 0.0
+    if (
+        likelihood_noise > 0
+        and isinstance(model, LinearReward)
+        and model.weight_prior_std is None
+        and "weight_prior_std" not in cfg.reward_options
+    ):
+        model.weight_prior_std = model.noisy_weight_prior_std
+    denoise_rounds = cfg.denoise_rounds
+    if denoise_rounds is None:
+        denoise_rounds = DENOISE_ROUNDS if likelihood_noise > 0 else 0
 
     def log_objective(evaluation: int, value: float) -> None:
         if logger is not None:
@@ -211,9 +224,7 @@ def run_protocol(cfg: IOCExperiment, *, logger: RunLogger | None = None) -> IOCR
         demos,
         scale_prior_mean=cfg.scale_prior_mean,
         noise=likelihood_noise,
-        denoise_rounds=(DENOISE_ROUNDS if likelihood_noise > 0 else 0)
-        if cfg.denoise_rounds is None
-        else cfg.denoise_rounds,
+        denoise_rounds=denoise_rounds,
         max_iter=cfg.max_iter,
         progress=cfg.progress,
         callback=log_objective,

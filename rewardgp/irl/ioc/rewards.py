@@ -138,11 +138,18 @@ class LinearReward(IOCReward):
             zero, where every ``-H`` is positive definite (the reference code uses 0.01 and the
             dummy feature).
         weight_prior_std: When given, a Gaussian prior ``N(0, std^2)`` on each state weight
-            (in units of the control cost); none by default.
+            (in units of the control cost); none by default (see :attr:`noisy_weight_prior_std`).
     """
 
     scale_prior_mean = 1000.0
-    noise_model_by_default = False
+    noise_model_by_default = True
+    #: The ``weight_prior_std`` a protocol gives a linear reward fitted to noisy examples unless
+    #: told otherwise (:mod:`rewardgp.experiments.ioc`). Exact examples pin every weight an example
+    #: feels (their gradients must vanish, ``s*`` is large); noisy ones leave the gradients free up
+    #: to the noise, and on the plane the weights of bumps no example comes near drifted to -0.5
+    #: to -40 control costs (their far tails bend the paths' ``H``), where the true weights are at
+    #: most 0.375 (README, "Noisy examples").
+    noisy_weight_prior_std: float = 1.0
 
     def __init__(
         self,
