@@ -11,8 +11,9 @@ Sections (``--section``; all by default):
 - ``plane``: 16 and 32 locally optimal examples (``--counts`` for others, ``--global`` adds
   globally optimal ones, ``--maxent`` the discretised MaxEnt baseline), linear and GP reward.
 - ``noise``: 16 locally optimal plane examples with Gaussian control noise (``--noise``, 0.05
-  by default) added; the protocol's default likelihood (the GP's assumes that noise, the
-  linear reward's does not: ``IOCExperiment.likelihood_noise``).
+  by default) added; the protocol's default likelihood (both rewards assume that noise, given,
+  not estimated, refit at the denoised examples, and the linear reward's weights get a prior:
+  ``IOCExperiment.likelihood_noise`` and ``denoise_rounds``).
 - ``arm``: 2 to 8 links, 16 locally optimal examples of 32 steps (``--arm-seeds`` seeds).
 - ``driving``: each style from 16 globally optimal examples (``--driving-seeds`` seeds, 16 test
   scenes); the learned driver's speed, lane changes and distances next to the true style's.

@@ -483,3 +483,21 @@ def test_denoise_finds_the_mode_and_recovers_clean_examples():
     assert_close(denoise(likelihood, params, scale=1e-9), demos.controls, 1e-6)
     with pytest.raises(ValueError, match="noise"):
         Likelihood(task, model, demos, expansion=u)
+
+
+def test_protocol_with_noisy_examples_assumes_their_noise_and_denoises_by_default():
+    from rewardgp.experiments.ioc import DENOISE_ROUNDS, IOCExperiment, run_protocol
+
+    small = {"task_options": {"horizon": 4}, "demos": 2, "test_starts": 2, "restarts": 1, "max_iter": 5}
+    out = run_protocol(IOCExperiment(noise=0.05, progress=False, **small))
+    assert out.summary["likelihood_noise"] == 0.05
+    assert out.summary["denoise_rounds"] == out.result.denoise_rounds == DENOISE_ROUNDS
+    assert out.model.weight_prior_std == LinearReward.noisy_weight_prior_std
+    assert out.result.expansion is not None and out.result.expansion.shape == out.demos.controls.shape
+    exact = run_protocol(IOCExperiment(progress=False, **small))
+    assert exact.summary["likelihood_noise"] == 0.0 and exact.result.denoise_rounds == 0
+    assert exact.model.weight_prior_std is None and exact.result.expansion is None
+    with pytest.raises(ValueError, match="denoise_rounds"):
+        IOCExperiment(denoise_rounds=-1)
+    with pytest.raises(ValueError, match="denoise_rounds"):
+        fit(Plane(horizon=3), LinearReward.for_task(Plane(horizon=3)), exact.demos, denoise_rounds=-1)
