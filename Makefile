@@ -6,6 +6,9 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 THREADS ?= 1
+# Test workers (pytest-xdist): both cores of a 2-core machine, a file per worker at a time, so the
+# README's blocks (tests/test_readme.py) run in order on one.
+WORKERS ?= 2
 # imitation and seals, the peers the tabular IRL tests compare with (tests/irl/_imitation_peer.py),
 # installed apart: imitation 1.0.1 needs gymnasium 0.29 and stable-baselines3 2.2, the project
 # gymnasium 1.4. Their pure-Python packages go, without dependencies, into a folder that only those
@@ -52,7 +55,7 @@ format: $(STAMP)
 	$(VENV)/bin/ruff format .
 
 test: lint $(PEER_STAMP)
-	OMP_NUM_THREADS=$(THREADS) MKL_NUM_THREADS=$(THREADS) MUJOCO_GL=egl $(PY) -m pytest --durations=25
+	OMP_NUM_THREADS=$(THREADS) MKL_NUM_THREADS=$(THREADS) MUJOCO_GL=egl $(PY) -m pytest -n $(WORKERS) --dist loadfile --durations=25
 
 demo: $(STAMP)
 	OMP_NUM_THREADS=2 MUJOCO_GL=egl $(PY) -m trainers.active_reward seed=0 run_dir=runs/demo/$$(date +%Y%m%d-%H%M%S)
