@@ -15,11 +15,17 @@ Sections (run one or all):
   kernel on raw outcomes trained on ratings only, and with representation learning on the
   unrated library. Gap to the oracle closed (mean and worst seed), ratings asked, fit time
   per refit (wall and process CPU).
+- ``extrapolation``: calibration away from the ratings on the via point (the deep kernels'
+  failure there): fitted on 30 ratings of an oracle run's first 5 iterations, scored on the
+  rest of them and on iterations 10-14, for the plain GPs, the deep kernels and the
+  distance-aware ones (``distance=``, :class:`~rewardgp.models.sequence.RawDistance`).
 - ``transfer``: the grasp reward learned on the box from raw outcomes (the deep kernel on
   ratings only, chosen before any transfer ran) starts learning on the other objects with no
   new ratings, next to the same with hand features, for the seeds whose box runs are finished.
 
-Usage: ``python -m benchmarks.raw_outcomes --section all --workers 2``. Runs are cached under
+Usage: ``python -m benchmarks.raw_outcomes --section all --workers 2``; a part of the loop:
+``--section loop --loop-tasks via_point --keys deep_gp_sum`` (the other tables are kept), or
+on development seeds without touching the results: ``--dev --seeds 20``. Runs are cached under
 ``runs/benchmarks/raw_outcomes`` (resumable); results go to
 ``benchmarks/results/raw_outcomes.txt`` and ``.json``.
 """
@@ -495,6 +501,95 @@ def offline_text(results: dict[str, dict[str, dict[int, list]]]) -> str:
     return "\n".join(lines)
 
 
+# --------------------------------------------------------------------------- extrapolation
+
+
+#: The extrapolation section's models: (name, options, outcomes).
+FAR_VARIANTS = {
+    "GP, hand features": ("gp", {}, "features"),
+    "GP, raw": ("gp", {}, "raw"),
+    "deep kernel": ("deep_sequence", {}, "raw"),
+    "deep kernel, pretrained": ("deep_sequence_pretrained", {}, "raw"),
+    "deep + fixed-scale SE (sum)": ("deep_sequence", {"distance": "sum"}, "raw"),
+    "deep x fixed-scale SE (product)": ("deep_sequence", {"distance": "product"}, "raw"),
+    "deep x fixed-scale SE (product, 2x)": ("deep_sequence", {"distance": "product", "distance_scale": 2.0}, "raw"),
+    "deep + raw GP kernel (gp_sum)": ("deep_sequence", {"distance": "gp_sum"}, "raw"),
+    "gp_sum, pretrained": ("deep_sequence_pretrained", {"distance": "gp_sum"}, "raw"),
+}
+FAR_SEEDS = (200, 201)
+
+
+def section_extrapolation(args) -> tuple[str, dict]:
+    """Calibration away from the ratings, via point: an oracle run of 15 iterations x 30 (seeds
+    :data:`FAR_SEEDS`); 30 ratings (true reward + 5 % of its spread as noise) of iterations 0-4;
+    scored on the other rollouts of iterations 0-4 (near) and on iterations 10-14 (far, where
+    the policy has moved): RMSE / reward std, NLPD, the RMS of the standardised error ``z``
+    (1 when calibrated, above 1 overconfident), the median ``sigma / sigma_n`` and the share of
+    rollouts the lambda rule (1.5) would ask about."""
+    from rewardgp.models import build_model
+
+    per = 30
+    results: dict[str, dict[str, list]] = {v: {"near": [], "far": []} for v in FAR_VARIANTS}
+    for seed in FAR_SEEDS:
+        task = build_task("via_point", "raw")
+        from rewardgp.active import ActiveRewardLearner
+
+        learner = ActiveRewardLearner(task, None, ActiveConfig(mode="oracle"), seed=seed)
+        for _ in range(15):
+            learner.step()
+        rollouts = learner.rollouts
+        raw, hand, reward = rollouts.outcomes, task.inner(rollouts).outcomes, task.true_reward(rollouts)
+        g = torch.Generator().manual_seed(0)
+        early = torch.randperm(5 * per, generator=g)
+        train, parts = early[:30], {"near": early[30:], "far": torch.arange(10 * per, 15 * per)}
+        ratings = reward + 0.05 * reward.std() * torch.randn(reward.shape, generator=g, dtype=reward.dtype)
+        for variant, (name, options, outcomes) in FAR_VARIANTS.items():
+            x = hand if outcomes == "features" else raw
+            model = build_model(name, x[train], ratings[train], **options)
+            if hasattr(model, "observe_unrated"):
+                model.observe_unrated(x[: 5 * per])
+            model.fit()
+            for part, index in parts.items():
+                mean, std = model.predict(x[index])
+                var = std**2 + model.noise_std**2
+                error = mean - reward[index]
+                ratio = std / model.noise_std
+                results[variant][part].append(
+                    {
+                        "seed": seed,
+                        "rmse": float(error.pow(2).mean().sqrt() / reward.std()),
+                        "nlpd": float((0.5 * torch.log(2 * math.pi * var) + 0.5 * error**2 / var).mean()),
+                        "z": float((error**2 / var).mean().sqrt()),
+                        "ratio": float(ratio.median()),
+                        "ask": float((ratio > ActiveConfig().threshold).double().mean()),
+                    }
+                )
+            print(seed, variant, results[variant]["far"][-1], flush=True)
+    head = f"{'model':36}" + "".join(
+        f" {part + ' ' + k:>{w}}"
+        for part in ("near", "far")
+        for k, w in (("rmse", 10), ("nlpd", 9), ("z", 6), ("s/n", 8), ("ask", 8))
+    )
+    lines = [
+        "extrapolation (via point, seeds " + ", ".join(map(str, FAR_SEEDS)) + "): 30 ratings of iterations 0-4 of an "
+        "oracle run; near: the other rollouts of iterations 0-4, far: iterations 10-14; means over seeds. z: RMS of "
+        "(mean - reward) / predictive std (1 calibrated, > 1 overconfident); s/n: median sigma / sigma_n; ask: share "
+        "with sigma / sigma_n > 1.5 (the lambda rule)",
+        head,
+        "-" * len(head),
+    ]
+    for variant, parts_ in results.items():
+        cells = ""
+        for part in ("near", "far"):
+            r = parts_[part]
+            cells += "".join(
+                f" {statistics.fmean(x[k] for x in r):>{w}.{d}f}"
+                for k, w, d in (("rmse", 10, 3), ("nlpd", 9, 2), ("z", 6, 2), ("ratio", 8, 2), ("ask", 8, 2))
+            )
+        lines.append(f"{variant:36}{cells}")
+    return "\n".join(lines), results
+
+
 # --------------------------------------------------------------------------- main
 
 
@@ -528,7 +623,7 @@ def write(sections: dict[str, tuple[str, Any]]) -> None:
     for name, (text, payload) in sections.items():
         saved[name] = {"text": text, "payload": payload, "machine": machine_text()}
     path.write_text(json.dumps(saved, indent=1, default=str))
-    order = [s for s in ("offline", "loop", "transfer") if s in saved]
+    order = [s for s in ("offline", "extrapolation", "loop", "transfer") if s in saved]
     text = "\n\n".join(f"[{s}] {saved[s]['machine']}\n{saved[s]['text']}" for s in order)
     (RESULTS / "raw_outcomes.txt").write_text(text + "\n")
     print(text)
@@ -536,7 +631,9 @@ def write(sections: dict[str, tuple[str, Any]]) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--section", default="all", choices=["all", "offline", "loop", "transfer", "time"])
+    parser.add_argument(
+        "--section", default="all", choices=["all", "offline", "loop", "transfer", "time", "extrapolation"]
+    )
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS))
     parser.add_argument("--tasks", nargs="+", default=list(TASKS), help="the offline section's tasks")
@@ -568,6 +665,9 @@ def main() -> None:
         return
     if "offline" in sections:
         write({"offline": section_offline(args)})
+    if args.section == "extrapolation":
+        write({"extrapolation": section_extrapolation(args)})
+        return
     payload = None
     if "loop" in sections and args.dev:  # development seeds: the table printed, the results untouched
         print(loop_table(loop_rows(args))[0])
