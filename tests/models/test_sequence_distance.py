@@ -149,9 +149,22 @@ def test_gp_sum_without_its_deep_part_is_the_plain_raw_gp_and_it_is_saved_and_lo
     assert torch.allclose(std, want_std, rtol=1e-3)
 
 
+def test_raw_noise_holds_the_noise_at_the_plain_raw_gps_fit():
+    x, y = traces(12, 6)
+    model = build_model("deep_sequence", x, y, samples=L, hidden=4, steps=15, distance="gp_sum", raw_noise=True)
+    _, rest = model._trained_parameters()
+    assert not any(p is model.likelihood.raw_noise for p in rest)
+    model.fit()
+    gp = RewardGP(x, y).fit()
+    assert float(model.likelihood.noise.detach()) == pytest.approx(float(gp.likelihood.noise.detach()), rel=1e-9)
+    assert model.spec.kwargs["raw_noise"] is True
+
+
 def test_bad_distance_options_are_refused():
     x, y = traces(6, 5)
     with pytest.raises(ValueError, match="distance must be one of"):
         model_of("far", x, y)
     with pytest.raises(ValueError, match="distance_scale"):
         model_of("product", x, y, distance_scale=0.0)
+    with pytest.raises(ValueError, match="raw_noise=True needs distance='gp_sum'"):
+        model_of("product", x, y, raw_noise=True)
