@@ -181,9 +181,10 @@ def _derivatives(
         z, offset = u, epsilon + log_q
     else:
         z, offset = u + log_q, epsilon
-    log_total = torch.logsumexp(z, -1, keepdim=True)
-    p = torch.exp(z - log_total)
-    c = log_total + offset  # eps + log sum_i q_i exp(A_i / eta), b x 1
+    log_p = torch.log_softmax(z, -1)
+    p = torch.exp(log_p)
+    # log sum_i exp(z_i) = z_i - log p_i for every i; the first column's rounding is eps |z_1|.
+    c = (z[:, :1] - log_p[:, :1]) + offset  # eps + log sum_i q_i exp(A_i / eta), b x 1
     eta_c = eta * c
     first = eta_c - advantage if log_eta else c - u  # b x n
     if k == 0:
@@ -225,12 +226,16 @@ class _StandardDual:
         n, k = features.shape
         self.uniform_log_q: Tensor | float = -math.log(n) if log_q is None else log_q
         self.constant = (features == features[:1]).all(0).tolist()
-        self.first_row = features[0]
         self.kept = [j for j, is_constant in enumerate(self.constant) if not is_constant]
         if self.kept == list(range(k - len(self.kept), k)):
-            free = features[:, k - len(self.kept) :]  # a view, as for a constant first column
+            self._kept_index: slice | list[int] = slice(k - len(self.kept), k)  # as for a constant first column
         else:
-            free = features[:, self.kept]
+            self._kept_index = self.kept
+        free = features[:, self._kept_index]
+        # The first constant feature, where it is non-zero, carries alpha's constant (see alpha).
+        first = self.constant.index(True) if True in self.constant else None
+        value = None if first is None else float(features[0, first])
+        self._first_constant = None if not value else (first, value)
         if not free.shape[1]:
             self.spread, self.centre = free.new_ones(0), free.new_zeros(0)
         elif log_q is None:
@@ -239,8 +244,8 @@ class _StandardDual:
             self.spread, self.centre = free.std(0), torch.exp(log_q) @ free
         self.free = (free - self.centre) / self.spread
         #: The derivatives' ``b x n x (1 + k)`` matrix, ``-free`` in its last ``k`` columns.
-        self.buffer = torch.cat([rewards.new_empty(n, 1), self.free.neg()], -1).expand(rewards.shape[0], n, -1)
-        self.buffer = self.buffer.contiguous()
+        self.buffer = rewards.new_empty(rewards.shape[0], n, 1 + self.free.shape[1])
+        self.buffer[..., 1:] = -self.free
 
     def derivatives(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Value, gradient and (Gauss-Newton-like) Hessian in ``(y, alpha)``."""
@@ -298,13 +303,12 @@ class _StandardDual:
         ``V = scale (alpha'^T (phi_free - centre) / spread) + shift``: the free features get
         ``scale alpha' / spread``; the first constant feature (if it is non-zero) the rest.
         """
-        k = len(self.constant)
         scale, shift = self.scale[row], self.shift[row]
         free_alpha = scale * x[row, 1:] / self.spread
-        alpha = x.new_zeros(k)
-        alpha[self.kept] = free_alpha
-        first = self.constant.index(True) if True in self.constant else None
-        if first is not None and (value := float(self.first_row[first])) != 0:
+        alpha = x.new_zeros(len(self.constant))
+        alpha[self._kept_index] = free_alpha
+        if self._first_constant is not None:
+            first, value = self._first_constant
             alpha[first] = (shift - free_alpha @ self.centre) / value
         return alpha
 
