@@ -168,3 +168,45 @@ def test_bad_distance_options_are_refused():
         model_of("product", x, y, distance_scale=0.0)
     with pytest.raises(ValueError, match="raw_noise=True needs distance='gp_sum'"):
         model_of("product", x, y, raw_noise=True)
+
+
+class _Stop(Exception):
+    pass
+
+
+def test_a_resumed_gp_sum_run_ends_as_an_uninterrupted_one(tmp_path):
+    from dataclasses import replace
+
+    from _toy import NoisyRater, ToyTask
+
+    from rewardgp.experiments.active import ActiveExperiment, run
+
+    base = ActiveExperiment(
+        task="_toy:ToyTask",
+        rollouts_per_iteration=12,
+        eval_rollouts=20,
+        threshold=0.5,
+        max_queries_per_iteration=2,
+        iterations=3,
+        plot_every=0,
+        progress=False,
+        oracle=False,
+        seed=8,
+        model="deep_sequence",
+        model_options={"samples": 3, "hidden": 4, "steps": 20, "refit_steps": 5, "distance": "gp_sum"},
+    )
+    task = ToyTask()
+    straight = run(replace(base, run_dir=str(tmp_path / "straight")), task=task, rater=NoisyRater(task))
+    assert straight.learner.model.raw_distance is not None
+
+    def stop(learner, stats):
+        if learner.iteration == 1:
+            raise _Stop
+
+    stopped = replace(base, run_dir=str(tmp_path / "stopped"))
+    with pytest.raises(_Stop):
+        run(stopped, task=task, rater=NoisyRater(task), on_iteration=stop)
+    again = run(replace(stopped, resume=True), task=ToyTask(), rater=NoisyRater(task))
+    assert again.history == straight.history
+    x = torch.randn(5, 3, dtype=D64, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(again.learner.model.predict(x)[0], straight.learner.model.predict(x)[0])
