@@ -83,15 +83,16 @@ class SequenceExtractor(nn.Module):
 
     ``conv``: two 1-D convolutions over time (``k -> c -> c`` channels, width 5, stride 2,
     tanh), flattened, then a linear layer to ``p``; ``mlp``: one tanh layer of ``hidden`` units
-    over the whole standardised recording, then linear to ``p``. Weights are drawn uniformly in
+    over the whole standardised recording, then linear to ``p``; ``linear``: one linear layer from
+    the standardised recording to ``p`` (a learned projection). Weights are drawn uniformly in
     ``+-1/sqrt(fan_in)`` from ``generator``, biases zero (the same seed, the same network).
 
     Args:
         samples: ``L``.
         channels: ``k``.
         feature_dim: ``p``.
-        architecture: ``conv`` or ``mlp``.
-        hidden: ``c`` (conv) or the hidden units (mlp).
+        architecture: ``conv``, ``mlp`` or ``linear``.
+        hidden: ``c`` (conv) or the hidden units (mlp); unused by ``linear``.
         persistent_stats: Whether the standardisation is in the state dict.
         generator: Draws the initial weights.
     """
@@ -363,7 +364,7 @@ class SequenceDeepKernelRewardGP(DeepKernelRewardGP):
             outcomes: ``n x (L * k)`` raw outcomes.
             ratings: ``n`` ratings.
             samples: ``L``.
-            architecture: ``conv`` or ``mlp`` (:class:`SequenceExtractor`).
+            architecture: ``conv``, ``mlp`` or ``linear`` (:class:`SequenceExtractor`).
             feature_dim: ``p``.
             hidden: The extractor's width.
             seed: Seeds the initial weights (a private generator).

@@ -41,7 +41,7 @@ def _mll(model) -> torch.Tensor:
     return mll(model(*model.train_inputs), model.train_targets)
 
 
-@pytest.mark.parametrize("architecture", ["conv", "mlp"])
+@pytest.mark.parametrize("architecture", ["conv", "mlp", "linear"])
 def test_the_extractors_gradients_flow_through_the_marginal_likelihood(architecture):
     x, y = traces(12, torch.Generator().manual_seed(0))
     model = SequenceDeepKernelRewardGP(x, y, samples=L, architecture=architecture, feature_dim=2, hidden=3)
