@@ -12,6 +12,11 @@ marginal likelihood:
   the active learner hands over through ``observe_unrated``), retrained as the library grows,
   and the marginal likelihood's training stays near it.
 
+With ``distance=`` (:class:`RawDistance`) the kernel also sees the recording itself (times, or
+plus, an SE on it at a scale the marginal likelihood does not choose), so that its variance grows
+away from the ratings even where the extractor maps far-apart recordings together (feature
+collapse, van Amersfoort et al. 2021).
+
 Deep kernels overfit the marginal likelihood on small data (Ober et al. 2021: the network
 correlates the few training points it sees and the evidence rewards it). Two guards, both
 measured in ``benchmarks/raw_outcomes.py``: decoupled weight decay of the network towards an
@@ -707,7 +712,7 @@ def _check_options(name: str, kwargs: dict[str, Any], *classes: type) -> None:
 @MODELS.register(
     "deep_sequence",
     help="a 1-D conv (or MLP) over a raw recording under an ARD SE, ratings only "
-    "(kwargs: samples, architecture, feature_dim, hidden, seed, steps, weight_decay, ...)",
+    "(kwargs: samples, architecture, feature_dim, hidden, seed, steps, weight_decay, distance, ...)",
 )
 def deep_sequence_reward_gp(outcomes: Tensor, ratings: Tensor, **kwargs: Any) -> SequenceDeepKernelRewardGP:
     """The model ``"deep_sequence"``: :class:`SequenceDeepKernelRewardGP` (its keyword arguments).
