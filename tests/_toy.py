@@ -81,3 +81,23 @@ def run_toy(task, rater, loop, **experiment):
     return run(
         config, task=task, rater=rater, reward_model=reward_model, store=store, on_iteration=on_iteration
     ).summary.to_json()
+
+
+#: The tests' small run of the toy task: a few short iterations, no oracle, no plots, no progress.
+SMALL_RUN = {
+    "task": "_toy:ToyTask",
+    "rollouts_per_iteration": 12,
+    "eval_rollouts": 20,
+    "threshold": 0.5,
+    "max_queries_per_iteration": 2,
+    "plot_every": 0,
+    "progress": False,
+    "oracle": False,
+}
+
+
+def small_run(**changes):
+    """An ``ActiveExperiment`` of :data:`SMALL_RUN` with ``changes`` (``seed``, ``iterations``, ``model``, ...)."""
+    from rewardgp.experiments.active import ActiveExperiment
+
+    return ActiveExperiment(**{**SMALL_RUN, **changes})

@@ -5,24 +5,13 @@ from dataclasses import replace
 
 import pytest
 import torch
-from _toy import NoisyRater, ToyTask
+from _toy import NoisyRater, ToyTask, small_run
 
 from rewardgp.experiments.active import ActiveExperiment, run
 from rewardgp.experiments.rundir import RunDirectory, RunDirectoryError
 from rewardgp.models import RewardGP
 
-BASE = ActiveExperiment(
-    task="_toy:ToyTask",
-    rollouts_per_iteration=12,
-    eval_rollouts=20,
-    threshold=0.5,
-    max_queries_per_iteration=2,
-    iterations=4,
-    plot_every=0,
-    progress=False,
-    oracle=False,
-    seed=7,
-)
+BASE = small_run(iterations=4, seed=7)
 
 
 class Stop(Exception):

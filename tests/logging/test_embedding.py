@@ -4,22 +4,17 @@ import csv
 from dataclasses import replace
 
 import torch
-from _toy import NoisyRater, ToyTask
+from _toy import NoisyRater, ToyTask, small_run
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from rewardgp.experiments.active import ActiveExperiment, run
+from rewardgp.experiments.active import run
 from rewardgp.logging.embedding import METADATA_HEADER, embedding_metadata
 
-RUN = ActiveExperiment(
-    task="_toy:ToyTask",
+RUN = small_run(
     rollouts_per_iteration=10,
     eval_rollouts=10,
-    threshold=0.5,
-    max_queries_per_iteration=2,
     iterations=2,
     plot_every=1,
-    progress=False,
-    oracle=False,
     seed=1,
     model="deep_sequence",
     model_options={"samples": 3, "hidden": 4, "steps": 20, "refit_steps": 5},

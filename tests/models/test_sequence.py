@@ -6,11 +6,11 @@ from dataclasses import replace
 
 import pytest
 import torch
-from _toy import NoisyRater, ToyTask
+from _toy import NoisyRater, ToyTask, small_run
 from botorch.acquisition import UpperConfidenceBound
 from gpytorch.mlls import ExactMarginalLogLikelihood
 
-from rewardgp.experiments.active import ActiveExperiment, run
+from rewardgp.experiments.active import run
 from rewardgp.models import (
     PretrainedSequenceRewardGP,
     SequenceDeepKernelRewardGP,
@@ -158,16 +158,8 @@ def test_botorch_acquisition_noise_and_a_saved_model(tmp_path):
     assert model.embed(x).shape == (20, 4)
 
 
-BASE = ActiveExperiment(
-    task="_toy:ToyTask",
-    rollouts_per_iteration=12,
-    eval_rollouts=20,
-    threshold=0.5,
-    max_queries_per_iteration=2,
+BASE = small_run(
     iterations=3,
-    plot_every=0,
-    progress=False,
-    oracle=False,
     seed=7,
     model="deep_sequence_pretrained",
     model_options={"samples": 3, "hidden": 4, "steps": 20, "refit_steps": 5, "pretrain_steps": 20, "refresh_steps": 5},

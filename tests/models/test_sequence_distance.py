@@ -177,20 +177,12 @@ class _Stop(Exception):
 def test_a_resumed_gp_sum_run_ends_as_an_uninterrupted_one(tmp_path):
     from dataclasses import replace
 
-    from _toy import NoisyRater, ToyTask
+    from _toy import NoisyRater, ToyTask, small_run
 
-    from rewardgp.experiments.active import ActiveExperiment, run
+    from rewardgp.experiments.active import run
 
-    base = ActiveExperiment(
-        task="_toy:ToyTask",
-        rollouts_per_iteration=12,
-        eval_rollouts=20,
-        threshold=0.5,
-        max_queries_per_iteration=2,
+    base = small_run(
         iterations=3,
-        plot_every=0,
-        progress=False,
-        oracle=False,
         seed=8,
         model="deep_sequence",
         model_options={"samples": 3, "hidden": 4, "steps": 20, "refit_steps": 5, "distance": "gp_sum"},
