@@ -101,3 +101,34 @@ def small_run(**changes):
     from rewardgp.experiments.active import ActiveExperiment
 
     return ActiveExperiment(**{**SMALL_RUN, **changes})
+
+
+class Stopped(Exception):
+    """Raised from ``on_iteration`` by :func:`stop_and_resume` to stop a run mid-way."""
+
+
+def stop_and_resume(config, run_dir, *, make_rater=None, at=None, **resumed):
+    """Run ``config`` in ``run_dir`` on a :class:`ToyTask`, stop it after iteration ``at`` (the
+    first, by default) as a crash would, then resume it on a new task object (with the
+    configuration changes ``resumed``); returns the resumed run's result.
+
+    Args:
+        make_rater: ``task -> rater``; :class:`NoisyRater` by default (each run gets its own).
+    """
+    from dataclasses import replace
+
+    import pytest
+
+    from rewardgp.experiments.active import run
+
+    make_rater = NoisyRater if make_rater is None else make_rater
+    task = ToyTask()
+
+    def stop(learner, stats):
+        if at is None or learner.iteration == at:
+            raise Stopped
+
+    stopped = replace(config, run_dir=str(run_dir))
+    with pytest.raises(Stopped):
+        run(stopped, task=task, rater=make_rater(task), on_iteration=stop)
+    return run(replace(stopped, resume=True, **resumed), task=ToyTask(), rater=make_rater(task))

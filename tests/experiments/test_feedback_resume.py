@@ -6,7 +6,7 @@ from dataclasses import replace
 
 import pytest
 import torch
-from _toy import NoisyRater, ToyTask
+from _toy import NoisyRater, ToyTask, stop_and_resume
 
 from rewardgp.active import ActiveConfig, ActiveRewardLearner
 from rewardgp.experiments.active import ActiveExperiment, default_run_dir, run
@@ -98,16 +98,7 @@ def test_a_run_directory_bound_before_auto_resumes_reading_ratings_as_gaussian(t
     assert default_run_dir(replace(base, likelihood="auto")) == default_run_dir(base)
     straight = run(replace(base, run_dir=str(tmp_path / "straight")), task=task, rater=ScaledRater(task))
 
-    class Stop(Exception):
-        pass
-
-    def stop(learner, stats):
-        raise Stop
-
-    stopped = replace(base, run_dir=str(tmp_path / "stopped"))
-    with pytest.raises(Stop):
-        run(stopped, task=task, rater=ScaledRater(task), on_iteration=stop)
-    again = run(replace(stopped, likelihood="auto", resume=True), task=ToyTask(), rater=ScaledRater(task))
+    again = stop_and_resume(base, tmp_path / "stopped", make_rater=ScaledRater, likelihood="auto")
     assert again.summary.likelihood == "gaussian" and again.history == straight.history
 
 

@@ -5,7 +5,7 @@ from dataclasses import replace
 
 import pytest
 import torch
-from _toy import NoisyRater, ToyTask, small_run
+from _toy import NoisyRater, ToyTask, small_run, stop_and_resume
 
 from rewardgp.experiments.active import run
 from rewardgp.models.feedback_gp import FeedbackGP
@@ -75,16 +75,7 @@ def test_new_ratings_join_the_transferred_comparisons_and_a_resume_agrees(source
     assert learned.feedback["comparisons"].pairs.shape[0] == model.feedback["comparisons"].pairs.shape[0]
     assert first.summary.likelihood == "gaussian"
 
-    class Stop(Exception):
-        pass
-
-    def stop(learner, stats):
-        raise Stop
-
-    stopped = replace(config, run_dir=str(tmp_path / "stopped"))
-    with pytest.raises(Stop):
-        run(stopped, task=task, rater=NoisyRater(task), on_iteration=stop)
-    again = run(replace(stopped, resume=True), task=ToyTask(), rater=NoisyRater(task))
+    again = stop_and_resume(config, tmp_path / "stopped")
     assert again.history == first.history
     assert torch.equal(again.learner.model.predict(x_queries())[0], learned.predict(x_queries())[0])
 

@@ -6,7 +6,7 @@ from dataclasses import replace
 
 import pytest
 import torch
-from _toy import NoisyRater, ToyTask, small_run
+from _toy import NoisyRater, ToyTask, small_run, stop_and_resume
 from botorch.acquisition import UpperConfidenceBound
 from gpytorch.mlls import ExactMarginalLogLikelihood
 
@@ -166,10 +166,6 @@ BASE = small_run(
 )
 
 
-class Stop(Exception):
-    pass
-
-
 def test_a_resumed_pretrained_deep_kernel_run_ends_as_an_uninterrupted_one(tmp_path):
     task = ToyTask()
     straight = run(replace(BASE, run_dir=str(tmp_path / "straight")), task=task, rater=NoisyRater(task))
@@ -177,14 +173,7 @@ def test_a_resumed_pretrained_deep_kernel_run_ends_as_an_uninterrupted_one(tmp_p
     assert isinstance(model, PretrainedSequenceRewardGP)
     assert int(model.pretrained_at) > 12  # refreshed on the library the learner handed over
 
-    def stop(learner, stats):
-        if learner.iteration == 1:
-            raise Stop
-
-    stopped = replace(BASE, run_dir=str(tmp_path / "stopped"))
-    with pytest.raises(Stop):
-        run(stopped, task=task, rater=NoisyRater(task), on_iteration=stop)
-    again = run(replace(stopped, resume=True), task=ToyTask(), rater=NoisyRater(task))
+    again = stop_and_resume(BASE, tmp_path / "stopped", at=1)
     assert again.history == straight.history
     x = torch.randn(5, 3, dtype=D64, generator=torch.Generator().manual_seed(0))
     assert torch.equal(again.learner.model.predict(x)[0], model.predict(x)[0])

@@ -170,14 +170,10 @@ def test_bad_distance_options_are_refused():
         model_of("product", x, y, raw_noise=True)
 
 
-class _Stop(Exception):
-    pass
-
-
 def test_a_resumed_gp_sum_run_ends_as_an_uninterrupted_one(tmp_path):
     from dataclasses import replace
 
-    from _toy import NoisyRater, ToyTask, small_run
+    from _toy import NoisyRater, ToyTask, small_run, stop_and_resume
 
     from rewardgp.experiments.active import run
 
@@ -191,14 +187,7 @@ def test_a_resumed_gp_sum_run_ends_as_an_uninterrupted_one(tmp_path):
     straight = run(replace(base, run_dir=str(tmp_path / "straight")), task=task, rater=NoisyRater(task))
     assert straight.learner.model.raw_distance is not None
 
-    def stop(learner, stats):
-        if learner.iteration == 1:
-            raise _Stop
-
-    stopped = replace(base, run_dir=str(tmp_path / "stopped"))
-    with pytest.raises(_Stop):
-        run(stopped, task=task, rater=NoisyRater(task), on_iteration=stop)
-    again = run(replace(stopped, resume=True), task=ToyTask(), rater=NoisyRater(task))
+    again = stop_and_resume(base, tmp_path / "stopped", at=1)
     assert again.history == straight.history
     x = torch.randn(5, 3, dtype=D64, generator=torch.Generator().manual_seed(0))
     assert torch.equal(again.learner.model.predict(x)[0], straight.learner.model.predict(x)[0])
