@@ -497,6 +497,16 @@ def test_protocol_with_noisy_examples_assumes_their_noise_and_denoises_by_defaul
     exact = run_protocol(IOCExperiment(progress=False, **small))
     assert exact.summary["likelihood_noise"] == 0.0 and exact.result.denoise_rounds == 0
     assert exact.model.weight_prior_std is None and exact.result.expansion is None
+    # The callback counts evaluations over every refit; the result's figures are the last fit's.
+    seen = []
+    task = Plane(horizon=4)
+    model = LinearReward.for_task(task, weight_prior_std=1.0)
+    result = fit(
+        task, model, out.demos, noise=0.05, denoise_rounds=2, max_iter=5, callback=lambda i, v: seen.append((i, v))
+    )
+    assert result.denoise_rounds == 2
+    assert [i for i, _ in seen] == list(range(result.evaluations))
+    assert seen[-1][1] == result.objective
     with pytest.raises(ValueError, match="denoise_rounds"):
         IOCExperiment(denoise_rounds=-1)
     with pytest.raises(ValueError, match="denoise_rounds"):

@@ -402,6 +402,8 @@ def fit(
             task, reward, demos, scale_prior_mean=scale_prior_mean, noise=noise, expansion=expansion
         )
         warm = {**result.params, "log_scale": torch.log(torch.as_tensor(result.scale, dtype=reward.dtype))}
+        if callback is not None:  # evaluations counted over every refit, from 0
+            options["callback"] = lambda i, value, before=evaluations: callback(before + i, value)
         result = _fit(likelihood, warm, **options)  # type: ignore[arg-type]
         rounds += result.rounds
         iterations += result.iterations
