@@ -6,9 +6,10 @@ nothing was tuned), one run of the library's protocol (:func:`rewardgp.experimen
 as ``python -m trainers.active_reward ...``) per setting (:data:`SETTINGS`), every one at the
 loop's default configuration (UCB, lambda 1.5, costs 1 per question):
 
-- ``ratings, gaussian``: ratings read as exact values, the papers' RewardGP (as before issue 14);
+- ``ratings, gaussian``: ratings read as exact values, the papers' RewardGP (as before issue 14;
+  still the default where the rater has no scale, as on the via-point task);
 - ``ratings, bounded``: ratings read as clipped to the scale (grasp only: the via-point expert
-  rates on no scale);
+  rates on no scale); the default, ``likelihood=auto``, where the scale is known;
 - ``comparisons``: only comparisons (the grasp's initial questions compare random rollouts);
 - ``mixed``: per question the kind of higher mutual information per unit effort (its ratings read
   by ``likelihood=auto``: bounded on the grasp's scale, Gaussian on the via-point task);
