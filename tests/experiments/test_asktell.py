@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from _serve import Serve
 from _toy import NoisyRater, ToyTask
 
 from rewardgp.active import STOP_REASONS, ActiveConfig, ActiveRewardLearner, IterationStats
@@ -162,45 +163,6 @@ def test_iteration_stats_document_every_field():
 
 
 # ---------------------------------------------------------------------- killed and resumed
-class Serve:
-    """``python -m trainers.asktell DIR serve CONFIG`` in a child process, a JSON request per line."""
-
-    def __init__(self, path, config_file):
-        args = [sys.executable, "-m", "trainers.asktell", str(path), "serve", str(config_file)]
-        self.proc = subprocess.Popen(
-            args, cwd=ROOT, env=ENV, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-        )
-        self.first = self.read()
-
-    def send(self, command, request):
-        self.proc.stdin.write(json.dumps({"command": command, **request}) + "\n")
-        self.proc.stdin.flush()
-
-    def read(self):
-        line = self.proc.stdout.readline()
-        assert line, self.proc.stderr.read()
-        reply = json.loads(line)
-        assert reply["ok"], reply["error"]
-        return reply["result"]
-
-    def call(self, command, request):
-        self.send(command, request)
-        return self.read()
-
-    def kill(self):
-        self.proc.kill()
-        assert self.proc.wait() == -9
-        self.proc.stdout.close()
-        self.proc.stderr.close()
-        self.proc.stdin.close()
-
-    def close(self):
-        self.proc.stdin.close()
-        assert self.proc.wait() == 0, self.proc.stderr.read()
-        self.proc.stdout.close()
-        self.proc.stderr.close()
-
-
 class Killed(Exception):
     pass
 

@@ -14,8 +14,6 @@ import json
 import math
 import os
 import sqlite3
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -23,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from _serve import Serve
 from _toy import ToyTask
 
 from rewardgp.active import ActiveConfig, ActiveRewardLearner
@@ -238,38 +237,6 @@ def test_bad_answers_are_refused_before_anything_changes(tmp_path):
 
 
 # ---------------------------------------------------------------------- killed and resumed
-class Serve:
-    """``python -m trainers.asktell DIR serve CONFIG`` in a child process, a JSON request per line."""
-
-    def __init__(self, path, config_file):
-        args = [sys.executable, "-m", "trainers.asktell", str(path), "serve", str(config_file)]
-        self.proc = subprocess.Popen(
-            args, cwd=ROOT, env=ENV, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-        )
-        self.first = self.read()
-
-    def send(self, command, request):
-        self.proc.stdin.write(json.dumps({"command": command, **request}) + "\n")
-        self.proc.stdin.flush()
-
-    def read(self):
-        line = self.proc.stdout.readline()
-        assert line, self.proc.stderr.read()
-        reply = json.loads(line)
-        assert reply["ok"], reply["error"]
-        return reply["result"]
-
-    def call(self, command, request):
-        self.send(command, request)
-        return self.read()
-
-    def kill(self):
-        self.proc.kill()
-        assert self.proc.wait() == -9
-        for stream in (self.proc.stdout, self.proc.stderr, self.proc.stdin):
-            stream.close()
-
-
 class Killed(Exception):
     pass
 
