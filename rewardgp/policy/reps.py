@@ -168,11 +168,11 @@ def _derivatives(
     and the Gauss-Newton-like Hessian ``J H J = Cov_p(A, phi) / eta`` (the dropped term
     ``dg/dy`` vanishes at the minimum, so the convergence stays quadratic).
 
-    Both come from one ``b x n x (1 + k)`` matrix ``v_i = (d - A_i, -phi(s_i))`` (``A_i / eta``
-    and ``c`` in place of ``A_i`` and ``eta c`` without ``log_eta``, ``d`` the first gradient
-    entry's constant): its p-mean is the gradient (less ``phi_hat``) and its p-covariance,
-    which neither the shift nor the sign changes, over eta the Hessian. ``buffer`` is that
-    matrix with ``-phi`` already in its last ``k`` columns; the first is overwritten.
+    Both come from one ``b x n x (1 + k)`` matrix with rows ``v_i = (eta c - A_i, -phi(s_i))``
+    (``c - A_i / eta`` first without ``log_eta``; ``c`` is ``eps + log sum_i q_i exp(A_i / eta)``):
+    its p-mean is the gradient (less ``phi_hat`` in the alpha entries), and its p-covariance over
+    eta, which the shift by ``eta c`` and the sign leave alone, is the Hessian. ``buffer`` is that
+    matrix with ``-phi`` already in its last ``k`` columns; its first column is overwritten.
     """
     b, (n, k) = eta.shape[0], features.shape
     advantage = rewards if k == 0 else torch.addmm(rewards, alpha, features.mT, alpha=-1)  # b x n
