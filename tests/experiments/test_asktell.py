@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from _serve import Serve
+from _serve import ENV, ROOT, TOY_SESSION, Serve, execute, in_process
 from _toy import NoisyRater, ToyTask
 
 from rewardgp.active import STOP_REASONS, ActiveConfig, ActiveRewardLearner, IterationStats
@@ -39,21 +39,14 @@ from rewardgp.raters.human import gif_bytes
 from rewardgp.raters.store import QueryClosedError, RatingStore
 from rewardgp.tasks.base import Rollouts
 
-ROOT = Path(__file__).resolve().parents[2]
 LOOP = {"rollouts_per_iteration": 8, "threshold": 0.5, "max_queries_per_iteration": 3}
 CONFIG = {
-    "context_dim": 1,
-    "parameter_dim": 3,
-    "outcome_dim": 3,
-    "initial_covariance": [0.5, 0.5, 0.5],  # the toy task's W0 = 0, Sigma0 = 0.5 I, phi(s) = (1, s)
-    "context_low": [-1.0],
-    "context_high": [1.0],
+    **TOY_SESSION,
     "seed": 3,
     "iterations": 3,
     "loop": LOOP,
 }
 TASK = ToyTask()
-ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 def config(**changes):
@@ -64,12 +57,6 @@ def rate(question, seed=3):
     """Minus the squared distance, with noise that depends on the question only (no state to lose)."""
     noise = random.Random(f"{seed}:{question['query_id']}").gauss(0.0, 0.05)
     return -sum(v * v for v in question["outcome"]) + noise
-
-
-def execute(batch):
-    contexts = torch.tensor(batch["contexts"], dtype=torch.float64)
-    parameters = torch.tensor(batch["parameters"], dtype=torch.float64)
-    return TASK.execute(contexts, parameters).outcomes.tolist()
 
 
 def drive(call, reply=None, *, on=None):
@@ -96,11 +83,6 @@ def drive(call, reply=None, *, on=None):
             reply = call("tell", {"batch_id": batch["batch_id"], "outcomes": execute(batch)})
         phase, questions = reply["phase"], reply["questions"]
     return log
-
-
-def in_process(path, cfg=None):
-    session = AskTellSession(path, cfg or config())
-    return session, lambda command, request: handle(session, command, request)
 
 
 def store_contents(path):

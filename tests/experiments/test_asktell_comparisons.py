@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from _serve import Serve
+from _serve import TOY_SESSION, Serve, execute, in_process
 from _toy import ToyTask
 
 from rewardgp.active import ActiveConfig, ActiveRewardLearner
@@ -30,18 +30,11 @@ from rewardgp.raters.feedback import ABOUT_EQUAL, FIRST_BETTER, SECOND_BETTER
 from rewardgp.raters.human import gif_bytes
 from rewardgp.raters.store import QueryClosedError, RatingStore
 
-ROOT = Path(__file__).resolve().parents[2]
-ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 TASK = ToyTask()
 BAND = 0.05  # |r(a) - r(b)| below this is "about equal"
 LOOP = {"rollouts_per_iteration": 8, "threshold": 0.5, "max_queries_per_iteration": 3}
 CONFIG = {
-    "context_dim": 1,
-    "parameter_dim": 3,
-    "outcome_dim": 3,
-    "initial_covariance": [0.5, 0.5, 0.5],  # the toy task's W0 = 0, Sigma0 = 0.5 I, phi(s) = (1, s)
-    "context_low": [-1.0],
-    "context_high": [1.0],
+    **TOY_SESSION,
     "seed": 3,
     "iterations": 2,
 }
@@ -73,12 +66,6 @@ class OutcomeRater:
     def compare(self, first, second):
         pairs = zip(first.outcomes.tolist(), second.outcomes.tolist(), strict=True)
         return torch.tensor([CODES[choice(a, b)] for a, b in pairs], dtype=torch.float64)
-
-
-def execute(batch):
-    contexts = torch.tensor(batch["contexts"], dtype=torch.float64)
-    parameters = torch.tensor(batch["parameters"], dtype=torch.float64)
-    return TASK.execute(contexts, parameters).outcomes.tolist()
 
 
 def reply_to(question):
@@ -121,11 +108,6 @@ def store_contents(path):
         }
     finally:
         con.close()
-
-
-def in_process(path, cfg):
-    session = AskTellSession(path, cfg)
-    return session, lambda command, request: handle(session, command, request)
 
 
 # ---------------------------------------------------------------------- the same loop
